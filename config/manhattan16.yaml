@@ -1,0 +1,1 @@
+../src/mfd_sim/mfd_sim/config/manhattan16.yaml

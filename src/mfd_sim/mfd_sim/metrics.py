@@ -1,0 +1,74 @@
+"""Run metrics (MODEL.md section 6), computed from the per-step records.
+
+Averages are per vehicle that requested entry: travel = time in the network,
+waiting = time in a pre-entry buffer plus time in a charging queue, total =
+travel + waiting; time on a charger is reported apart.  Every step contributes
+the vehicles present after it times T_s (a left Riemann sum of the state,
+consistent with the objective J = T_s * sum_k (S^a(k) - S^b(k))).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .network import Network
+from .plant import StepRecord
+
+
+@dataclass
+class RunMetrics:
+    steps: int
+    vehicles_requested: float
+    vehicles_exited: float
+    avg_travel_min: float
+    avg_waiting_min: float
+    avg_buffer_min: float
+    avg_queue_min: float
+    avg_total_min: float
+    avg_charging_min: float
+    total_time_spent_veh_h: float
+    max_buffer_veh: float
+    max_queue_veh: float
+    max_density_veh_km: float
+    conservation_max_rel_error: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def summarise(net: Network, records: list[StepRecord]) -> RunMetrics:
+    ts_h = net.ts_h
+    requested = float(sum(r.demand for r in records))
+    exited = float(sum(r.exited for r in records))
+    per_veh_min = 60.0 * ts_h / requested if requested > 0 else 0.0
+    network = sum(r.in_network for r in records)
+    buffers = sum(r.in_buffers for r in records)
+    queues = sum(r.in_queues for r in records)
+    chargers = sum(r.on_chargers for r in records)
+    return RunMetrics(
+        steps=len(records),
+        vehicles_requested=requested,
+        vehicles_exited=exited,
+        avg_travel_min=network * per_veh_min,
+        avg_waiting_min=(buffers + queues) * per_veh_min,
+        avg_buffer_min=buffers * per_veh_min,
+        avg_queue_min=queues * per_veh_min,
+        avg_total_min=(network + buffers + queues) * per_veh_min,
+        avg_charging_min=chargers * per_veh_min,
+        total_time_spent_veh_h=(network + buffers + queues + chargers) * ts_h,
+        max_buffer_veh=max((r.in_buffers for r in records), default=0.0),
+        max_queue_veh=max((r.in_queues for r in records), default=0.0),
+        max_density_veh_km=max((float(r.density.max()) for r in records), default=0.0),
+        conservation_max_rel_error=max((r.conservation_rel_error for r in records), default=0.0),
+    )
+
+
+def trajectory_arrays(records: list[StepRecord]) -> dict[str, np.ndarray]:
+    """Per-step series (for figures and saved trajectories), shape (steps, ...)."""
+    keys = ("density", "queue", "charging")
+    out = {k: np.array([getattr(r, k) for r in records]) for k in keys}
+    for k in ("demand", "admitted", "exited", "in_network", "in_buffers", "in_queues", "on_chargers"):
+        out[k] = np.array([getattr(r, k) for r in records])
+    return out

@@ -1,0 +1,28 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "mfd_sim"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    package_data={package_name: ["config/*.yaml"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob(package_name + "/config/*.yaml")),
+    ],
+    install_requires=["setuptools", "numpy", "pyyaml", "pydantic"],
+    zip_safe=False,
+    maintainer="mfd-coordinator maintainers",
+    maintainer_email="maintainers@mfd-coordinator.org",
+    description="Regional MFD traffic and EV-charging model core and plant simulator node.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "mfd-plant = mfd_sim.cli:main",
+        ],
+    },
+)
