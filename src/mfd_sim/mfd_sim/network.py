@@ -63,7 +63,9 @@ class RegionEntry(RegionDefaults):
 
 class GroupEntry(_Strict):
     name: str
-    charging_steps: int = Field(ge=0, description="tau_l in sampling steps; 0 only for group 0")
+    # strict: a whole number of steps; without it pydantic would read True as 1
+    # and the string "3" as 3.
+    charging_steps: int = Field(ge=0, strict=True, description="tau_l in sampling steps; 0 only for group 0")
     share: float = Field(ge=0, le=1)
 
 
@@ -188,7 +190,9 @@ def _format_pydantic(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in e["loc"])
-        lines.append(f"{loc.replace('.[', '[')}: {e['msg']}")
+        # a model-level check (e.g. rho_c < rho_j) has an empty location: the
+        # caller's prefix already names the object, so do not print ": : ...".
+        lines.append(f"{loc.replace('.[', '[')}: {e['msg']}" if loc else e["msg"])
     return "; ".join(lines)
 
 
@@ -285,7 +289,14 @@ def network_from_dict(data: dict[str, Any], source: str = "network") -> Network:
         if sc.od_split == "uniform":
             split = np.full((len(origins), len(dests)), 1.0 / (len(origins) * len(dests)))
         else:
-            split = np.asarray(sc.od_split, dtype=float)
+            rows = [len(row) for row in sc.od_split]
+            if len(set(rows)) > 1:
+                # ragged rows: np.asarray would raise a bare numpy ValueError
+                fail(
+                    f"scenarios.{name}.od_split: shape: rows of lengths {rows}, must be "
+                    f"(origins, destinations) = ({len(origins)}, {len(dests)})"
+                )
+            split = np.asarray(sc.od_split, dtype=float).reshape(len(rows), rows[0] if rows else 0)
             if split.shape != (len(origins), len(dests)):
                 fail(
                     f"scenarios.{name}.od_split: shape {split.shape} must be "
