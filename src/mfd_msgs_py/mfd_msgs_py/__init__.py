@@ -1,0 +1,45 @@
+"""Versioned JSON messages, topic names and QoS of the MFD coordinator suite.
+
+Encoding and decoding need only numpy; ROS is imported lazily by
+`topics.qos_profile`, `topics.to_ros` and `topics.from_ros`.
+"""
+
+from types import ModuleType as _ModuleType
+
+from .codec import MAX_ABS, MAX_MESSAGE_BYTES, MAX_OBJECTIVE, MAX_TEXT, MessageError
+from .dims import Dims
+from .schemas import (
+    COMMAND,
+    FORECAST,
+    MESSAGE_TYPES,
+    METRICS,
+    STATE,
+    CommandMsg,
+    ForecastMsg,
+    MetricsMsg,
+    StateMsg,
+    decode,
+    decode_command,
+    decode_forecast,
+    decode_metrics,
+    decode_state,
+    encode,
+    encode_command,
+    encode_forecast,
+    encode_metrics,
+    encode_state,
+)
+from .topics import (
+    COMMAND_TOPIC,
+    FORECAST_TOPIC,
+    METRICS_TOPIC,
+    STATE_TOPIC,
+    TOPIC_QOS,
+    TOPIC_SCHEMAS,
+    QosSpec,
+    from_ros,
+    qos_profile,
+    to_ros,
+)
+
+__all__ = [n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, _ModuleType)]

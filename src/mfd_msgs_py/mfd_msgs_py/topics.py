@@ -1,0 +1,106 @@
+"""Topic names and QoS of the suite, defined once for every node.
+
+QoS is plain data here (`QosSpec`); `qos_profile` turns it into an rclpy
+`QoSProfile` and is the only place, with `to_ros` / `from_ros`, that imports
+ROS, so encoding and decoding work without a ROS installation.  Publisher and
+subscriber must both use `qos_profile(topic)`: a transient-local subscriber
+does not match a volatile publisher.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from .schemas import COMMAND, FORECAST, METRICS, STATE
+
+STATE_TOPIC = "/mfd/state"
+FORECAST_TOPIC = "/mfd/forecast"
+COMMAND_TOPIC = "/mfd/command"
+METRICS_TOPIC = "/mfd/metrics"
+
+TOPIC_SCHEMAS = {
+    STATE_TOPIC: STATE,
+    FORECAST_TOPIC: FORECAST,
+    COMMAND_TOPIC: COMMAND,
+    METRICS_TOPIC: METRICS,
+}
+"""The message kind each topic carries."""
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """Keep-last QoS as plain data (keep-all is never used: memory must stay bounded)."""
+
+    depth: int
+    reliability: Literal["reliable", "best_effort"] = "reliable"
+    durability: Literal["volatile", "transient_local"] = "volatile"
+
+
+STATE_QOS = QosSpec(depth=10)
+"""Reliable: the coordinator plans from the measured state, and a lost state
+means a plan from stale data or a step without a fresh command.  Volatile: a
+coordinator that starts late must wait for the next state, not plan from an
+old one.  Depth 10 absorbs a few steps while the coordinator is solving."""
+
+FORECAST_QOS = QosSpec(depth=1, durability="transient_local")
+"""Transient local, depth 1: a forecast may be published once, before the
+coordinator is up; a late joiner still receives the latest one, and only the
+latest matters."""
+
+COMMAND_QOS = QosSpec(depth=1, durability="transient_local")
+"""Transient local, depth 1: a command is a held state (applied until
+valid_until_step), so only the latest one counts, and a simulator that
+(re)starts receives it at once.  A late delivery is harmless because the
+simulator checks the validity window against its own step."""
+
+METRICS_QOS = QosSpec(depth=100)
+"""Reliable and deep: loggers and bag recorders should see every step even when
+the simulator runs much faster than real time; volatile, since history is the
+bag's job, not the publisher's."""
+
+TOPIC_QOS = {
+    STATE_TOPIC: STATE_QOS,
+    FORECAST_TOPIC: FORECAST_QOS,
+    COMMAND_TOPIC: COMMAND_QOS,
+    METRICS_TOPIC: METRICS_QOS,
+}
+
+
+def qos_profile(topic_or_spec: str | QosSpec):
+    """rclpy QoSProfile of a topic name (one of TOPIC_QOS) or of a QosSpec."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    if isinstance(topic_or_spec, QosSpec):
+        qos = topic_or_spec
+    elif topic_or_spec in TOPIC_QOS:
+        qos = TOPIC_QOS[topic_or_spec]
+    else:
+        raise KeyError(f"no QoS defined for topic {topic_or_spec!r} (known: {sorted(TOPIC_QOS)})")
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=qos.depth,
+        reliability={"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}[
+            qos.reliability
+        ],
+        durability={"volatile": DurabilityPolicy.VOLATILE, "transient_local": DurabilityPolicy.TRANSIENT_LOCAL}[
+            qos.durability
+        ],
+    )
+
+
+def to_ros(text: str):
+    """JSON text -> std_msgs/String, ready to publish."""
+    from std_msgs.msg import String
+
+    if not isinstance(text, str):
+        raise TypeError(f"to_ros: expected str, got {type(text).__name__}")
+    return String(data=text)
+
+
+def from_ros(msg) -> str:
+    """std_msgs/String (anything with a str ``data``) -> JSON text for a decode_* function."""
+    data = getattr(msg, "data", None)
+    if not isinstance(data, str):
+        raise TypeError(f"from_ros: expected a std_msgs/String, got {type(msg).__name__}")
+    return data
