@@ -116,3 +116,24 @@ def validate_command(net: Network, cmd: PlantCommand) -> None:
             f"command.route: outflow shares of region {net.region_ids[r]!r}, destination "
             f"{net.region_ids[net.destinations[d]]!r}, group {l} sum to {total[r, d, l]:.6g}, not 1"
         )
+
+
+def clamped_command(net: Network, cmd: PlantCommand) -> PlantCommand:
+    """A copy of a validated command with its shares made exact.
+
+    `validate_command` accepts shares up to SHARE_TOL outside the rules (float
+    dust from a solver).  Applied as they are, such shares can move more
+    vehicles than there are (an exit share of 1 + 5e-7 on a region that empties
+    in one step leaves -5e-7 vehicles per vehicle), which the plant's invariant
+    checks then reject.  So clip every share to [0, 1], zero group 0's charging
+    share and rescale each (r, d, l)'s outflow shares to sum to exactly 1.
+    """
+    c = cmd.copy()
+    for a in c.arrays():
+        np.clip(a, 0.0, 1.0, out=a)
+    c.charge[:, :, 0] = 0.0
+    total = outflow_share_sum(net, c)  # within SHARE_TOL of 1 after validation
+    c.route /= total[net.edges[:, 0]]
+    c.charge /= total
+    c.exit /= total[net.destinations, np.arange(len(net.destinations)), 0]
+    return c

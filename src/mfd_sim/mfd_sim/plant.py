@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .command import PlantCommand, default_command, validate_command
+from .command import PlantCommand, clamped_command, default_command, validate_command
 from .model import edge_capacity, entry_capacity, mfd_outflow, region_density
 from .network import Network, Scenario
 from .model import demand_at
@@ -153,6 +153,9 @@ class Plant:
         cmd = command if command is not None else self._default
         if command is not None:
             validate_command(net, cmd)
+            # shares within the validation tolerance but not exact would move
+            # slightly more vehicles than there are: apply them exactly
+            cmd = clamped_command(net, cmd)
         d_in = self.demand(s.step) if demand is None else np.asarray(demand, dtype=float)
         if d_in.shape != s.buffer.shape or not np.isfinite(d_in).all() or (d_in < 0).any():
             raise ValueError(f"demand: need a finite non-negative array of shape {s.buffer.shape}")
