@@ -114,7 +114,8 @@ def _as_floats(name: str, values: list) -> np.ndarray:
 
 def _check_int(name, value, s: Spec, dims):
     if type(value) is not int:
-        raise MessageError(name, f"expected an integer, got {_json_type(value)}")
+        got = repr(value) if type(value) is float else _json_type(value)
+        raise MessageError(name, f"expected an integer, got {got}")
     if value < s.minimum:
         reason = "negative" if value < 0 else f"must be >= {s.minimum}"
         raise MessageError(name, f"{reason} ({value})")
@@ -139,7 +140,7 @@ def _check_text(name, value, s: Spec, dims):
     if not 1 <= len(value) <= MAX_TEXT:
         raise MessageError(name, f"length {len(value)} outside 1..{MAX_TEXT}")
     if s.kind == "network" and dims is not None and dims.network is not None and value != dims.network:
-        raise MessageError(name, f"network {value!r} is not {dims.network!r}")
+        raise MessageError(name, f"{value!r} is not this network ({dims.network!r})")
     return value
 
 
@@ -213,7 +214,8 @@ def _check_schema(obj: dict, schema: str) -> None:
     if name != want_name:
         raise MessageError("schema", f"wrong message kind {got[:MAX_TEXT]!r}, expected {schema!r}")
     if version != want_version:
-        raise MessageError("schema", f"unsupported version {version[:MAX_TEXT]!r} of {name} (this build reads {schema})")
+        reason = f"unsupported version {version[:MAX_TEXT]!r} of {name} (this build reads {schema})"
+        raise MessageError("schema", reason)
 
 
 def validate(cls, obj: dict, dims: Dims | None):
@@ -221,9 +223,10 @@ def validate(cls, obj: dict, dims: Dims | None):
     _check_schema(obj, cls.SCHEMA)
     specs = _specs(cls)
     names = {n for n, _ in specs}
-    extra = sorted((k for k in obj if k != "schema" and k not in names), key=str)
-    if extra:
-        raise MessageError(str(extra[0])[:MAX_TEXT], "unknown field")
+    # min, not sorted: a hostile object may hold millions of keys
+    extra = min((k for k in obj if k != "schema" and k not in names), default=None)
+    if extra is not None:
+        raise MessageError(extra[:MAX_TEXT], "unknown field")
     values = {}
     for name, s in specs:
         if name not in obj:
@@ -233,17 +236,22 @@ def validate(cls, obj: dict, dims: Dims | None):
     return cls(**values)
 
 
+def _check_size(size: int) -> None:
+    if size > MAX_MESSAGE_BYTES:
+        raise MessageError("message", f"size {size} bytes over the limit of {MAX_MESSAGE_BYTES} bytes")
+
+
 def parse(text) -> dict:
     """JSON text (str or UTF-8 bytes) -> a JSON object, size checked first."""
     if isinstance(text, (bytes, bytearray)):
         size = len(text)
     elif isinstance(text, str):
         # len() is a lower bound of the UTF-8 size, so huge text is refused before encoding it
-        size = len(text) if len(text) > MAX_MESSAGE_BYTES else len(text.encode("utf-8", "surrogatepass"))
+        exact = text.isascii() or len(text) > MAX_MESSAGE_BYTES
+        size = len(text) if exact else len(text.encode("utf-8", "surrogatepass"))
     else:
         raise MessageError("message", f"expected JSON text, got {type(text).__name__}")
-    if size > MAX_MESSAGE_BYTES:
-        raise MessageError("message", f"size {size} bytes over the limit of {MAX_MESSAGE_BYTES} bytes")
+    _check_size(size)
     try:
         if not isinstance(text, str):
             text = bytes(text).decode("utf-8")
@@ -313,7 +321,5 @@ def encode_as(cls, src: Any, dims: Dims | None, overrides: dict) -> str:
         obj[name] = _native(name, value, s)
     validate(cls, obj, dims)
     text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
-    size = len(text.encode("utf-8"))
-    if size > MAX_MESSAGE_BYTES:
-        raise MessageError("message", f"size {size} bytes over the limit of {MAX_MESSAGE_BYTES} bytes")
+    _check_size(len(text))  # ASCII: json.dumps escapes everything else
     return text
