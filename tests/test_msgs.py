@@ -1,8 +1,10 @@
 """mfd_msgs_py: exact round trips, one test per validation rule, garbage never crashes."""
 
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -173,6 +175,15 @@ def test_dims_rejects_inconsistent_networks(change):
     base = {k: getattr(DIMS, k) for k in ("region_ids", "origin_ids", "destination_ids", "edges", "G", "S")}
     with pytest.raises(ValueError):
         Dims(**{**base, **change})
+
+
+def test_every_example_in_schemas_md_decodes():
+    doc = (Path(__file__).parents[1] / "src" / "mfd_msgs_py" / "SCHEMAS.md").read_text()
+    examples = re.findall(r"```json\n(.*?)```", doc, flags=re.S)
+    doc_dims = Dims(region_ids=(1, 2), origin_ids=(1,), destination_ids=(2,),
+                    edges=((1, 2), (2, 1)), G=2, S=3, network="two-regions")  # fmt: skip
+    kinds = [type(decode(text, doc_dims)) for text in examples]
+    assert kinds == KINDS
 
 
 # ---- validation: one case per rule, each must name the field and the reason ----
