@@ -106,6 +106,16 @@ def test_grid_8x8_validates():
     assert net.charging_steps.tolist() == [0, 20, 40]
 
 
+def test_grid_dict_leaves_the_base_untouched(base):
+    mine = copy.deepcopy(base)
+    mine["scenarios"]["light"]["od_split"] = [[0.25] * 4] * 4
+    before = copy.deepcopy(mine)
+    net = network_from_dict(grid_network_dict(3, 3, origins=[1], destinations=[5, 9], base=mine))
+    assert mine == before
+    assert net.n_regions == 9 and len(net.edges) == 24  # 3x2 + 3x2 = 12 undirected
+    np.testing.assert_allclose(net.scenario("light").od_split, [[0.5, 0.5]])
+
+
 def test_unknown_scenario_names_the_field():
     msg = str(pytest.raises(ConfigError, load_network().scenario, "rush").value)
     assert "scenario" in msg and "'rush'" in msg

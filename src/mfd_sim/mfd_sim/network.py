@@ -10,6 +10,7 @@ sampling time and demand scenarios.  `load_network` validates it and returns a
 
 from __future__ import annotations
 
+import copy
 import importlib.resources
 from collections import deque
 from dataclasses import dataclass, field
@@ -388,7 +389,8 @@ def grid_network_dict(
     default case's parameters.  Default origins / destinations: the four corners
     / the four mid-edge regions.
     """
-    base = dict(base) if base is not None else yaml.safe_load(packaged_config().read_text())
+    # deep copy: the scenarios below are edited in place and must not change the caller's dict
+    base = copy.deepcopy(base) if base is not None else yaml.safe_load(packaged_config().read_text())
     rid = lambda i, j: i * cols + j + 1  # noqa: E731
     adjacency = [[rid(i, j), rid(i, j + 1)] for i in range(rows) for j in range(cols - 1)]
     adjacency += [[rid(i, j), rid(i + 1, j)] for i in range(rows - 1) for j in range(cols)]

@@ -116,7 +116,9 @@ class StepRecord:
 
 def _scale_to(cap, want):
     """Factor in [0, 1] that brings `want` down to `cap` (1 where want <= cap)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # over="ignore": cap / want overflows for a subnormal `want` in the branch
+    # np.where then discards (want <= cap); the selected values are all <= 1.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         f = np.where(want > cap, cap / np.where(want > 0, want, 1.0), 1.0)
     return np.clip(f, 0.0, 1.0)
 
