@@ -12,12 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mfd_sim.command import (
-    PlantCommand,
-    default_command,
-    outflow_share_sum,
-    validate_command,
-)
+from mfd_sim.command import default_command, outflow_share_sum, validate_command
 from mfd_sim.metrics import summarise, trajectory_arrays
 from mfd_sim.network import load_network, network_from_dict
 from mfd_sim.plant import InvariantViolation, Plant, empty_state
@@ -220,8 +215,6 @@ def test_full_queue_turns_arrivals_back_into_the_network():
     assert rec.connected == 0.0 and rec.turned_back == pytest.approx(5.0)
     assert plant.state.queue.sum() == pytest.approx(3.0)
     assert plant.state.charging.sum() == pytest.approx(2.0)
-    # S^d - S^c counts EVs still owing a charge: 5 in the network + 3 queued
-    assert plant.state.ev_requested == 0.0  # (they were placed, not requested)
     assert plant.state.connected == pytest.approx(2.0)
 
 
@@ -285,15 +278,19 @@ def test_admission_limited_by_entry_capacity_of_empty_origin():
     assert rec.admitted == pytest.approx(20.0)
     np.testing.assert_allclose(plant.state.n[0, 0], [15.0, 5.0])
     np.testing.assert_allclose(plant.state.buffer[0, 0], [15.0, 5.0])
-    # step 1: origin at rho 20 (< 32.5) still takes 20; it also sends 12 on to region 2
-    # (group 0: 15/20*12 = 9 routed; EVs: 3 to the station of region 1)
+    # step 1: origin at rho 20 (< 32.5) still takes 20, the rest of the buffer; its
+    # outflow 12 veh splits by density: group 0 15/20*12 = 9 on to region 2, EVs 3 to
+    # the station of region 1.
     rec = plant.step(demand=zeros_demand(net))
     assert rec.admitted == pytest.approx(20.0)
+    assert rec.transferred == pytest.approx(9.0) and rec.connected == pytest.approx(3.0)
     assert plant.state.buffer.sum() == pytest.approx(0.0)
+    np.testing.assert_allclose(plant.state.n[0, 0], [15 - 9 + 15, 5 - 3 + 5])  # [21, 7]
+    np.testing.assert_allclose(plant.state.n[1, 0], [9.0, 0.0])
 
 
 def test_admission_limited_by_entry_capacity_of_congested_origin():
-    net = network_from_dict(line_dict(2, groups=[G0], region={"q_c": 1800.0}))
+    net = network_from_dict(line_dict(2, groups=[G0]))
     n = np.zeros((2, 1, 1))
     n[0, 0, 0] = 65.0
     plant = plant_with(net, n=n)
@@ -392,8 +389,8 @@ def test_boundary_capacity_scales_transfers_down():
 
 
 def test_boundary_capacity_shared_by_destinations_and_groups():
-    # two flows want to cross 1->2 (dest 2 group 0, dest 3 EVs... routed), both scaled
-    # by the same factor.  Line 1-2-3, destinations 2 and 3.
+    # two flows (destinations 2 and 3) cross the same boundary 1->2 of the line
+    # 1-2-3 and are scaled by the same factor.
     net = network_from_dict(
         line_dict(3, origins=[1], destinations=[2, 3], groups=ev_groups(3), region={"b_max": 300})
     )
@@ -459,20 +456,20 @@ def test_releases_held_while_the_region_has_no_room():
 
 
 def test_admission_scaled_to_room_with_several_inflows():
-    # origin 2 in the middle of 1-2-3 receives from 1 and admits demand; only
-    # 130 - 125 + exits... keep it simple: region 2 at 125 with nothing leaving it
-    # (group 0 for dest 3 blocked by B into 3 = 0 as 3 is jammed).
+    # line 1-2-3, origin 2, destination 3, B_max 20000; region 3 jammed (nothing leaves
+    # it, nothing enters it: B into 3 = 0), so nothing leaves region 2 either.
     net = network_from_dict(
         line_dict(3, origins=[2], destinations=[3], groups=[G0], region={"b_max": 20000})
     )
     n = np.zeros((3, 1, 1))
-    n[0, 0, 0] = 30.0  # region 1: Q = 1800 -> 18 veh towards 2 (B into 2 = 20000/.75*5/130*0.01 = 10.26)
+    n[0, 0, 0] = 30.0  # region 1: rho_c -> Q = 1800 veh/h -> 18 veh towards 2
     n[1, 0, 0] = 125.0
     n[2, 0, 0] = 130.0
     plant = plant_with(net, n=n)
     rec = plant.step(demand=np.array([[[100.0]]]))
-    # region 2: room 5 veh, wanted: transfer 10.26 + admission min(100, entry 10.26) -> both
-    # scaled by 5 / 20.51: 2.5 each.
+    # into region 2 (rho 125): B_12 = entry = 20000/0.75*(5/130) = 1025.6 veh/h -> 10.256 veh,
+    # so 10.256 transfer + 10.256 admission wanted, but the room is 130 - 125 = 5 veh:
+    # both scaled by 5/20.513 -> 2.5 each.
     assert rec.admitted == pytest.approx(2.5)
     assert rec.transferred == pytest.approx(2.5)
     np.testing.assert_allclose(plant.state.n[:, 0, 0], [27.5, 130.0, 130.0])
