@@ -1,0 +1,185 @@
+"""The rolling-horizon coordinator and the open-loop / closed-loop runs.
+
+`Coordinator.command(state, forecast)` is what a control loop calls every
+step.  Every `control_period` steps (or when it has no usable plan) it
+re-solves the LP from the measured state and returns the plan's first
+command; in between it returns the next command of the current plan.
+
+Solver failure (infeasible, numerical trouble, time limit, exception) never
+raises: the coordinator keeps the previous plan and returns its next step
+("previous plan shifted one step") while that plan lasts, then the plant's
+default command.  `Coordinator.last_status` tells the caller which happened.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mfd_sim.command import PlantCommand, default_command
+from mfd_sim.metrics import RunMetrics, summarise
+from mfd_sim.model import demand_series
+from mfd_sim.network import Network, Scenario
+from mfd_sim.plant import Plant, PlantState, StepRecord
+from mfd_sim.runner import run_is_over
+
+from .plan import Plan, plan_commands
+from .problem import ProblemSettings, build_problem
+from .solvers import LPSolver, SolverSettings
+from .state_io import lp_parameters
+
+
+@dataclass
+class StepStatus:
+    step: int
+    source: str  # "solve", "plan" (held plan), "fallback-plan", "default"
+    solver_status: str = ""
+    solve_time_s: float = 0.0
+    setup_time_s: float = 0.0
+    iterations: int = 0
+    objective: float = float("nan")
+
+
+class Coordinator:
+    def __init__(
+        self,
+        net: Network,
+        strategy: str = "proposed",
+        horizon: int = 60,
+        control_period: int = 1,
+        solver: SolverSettings | None = None,
+        problem: ProblemSettings | None = None,
+    ):
+        if control_period < 1:
+            raise ValueError(f"control_period: must be a positive whole number of steps, got {control_period!r}")
+        self.net = net
+        self.settings = problem or ProblemSettings(horizon=horizon, strategy=strategy)
+        self.control_period = control_period
+        t = time.perf_counter()
+        self.cpb = build_problem(net, self.settings)
+        self.lp = LPSolver(self.cpb, solver)
+        self.build_time_s = time.perf_counter() - t
+        self.plan: Plan | None = None
+        self._default = default_command(net)
+        self._last_solve_step: int | None = None
+        self.last_status: StepStatus | None = None
+
+    @property
+    def horizon(self) -> int:
+        return self.settings.horizon
+
+    def solve(self, state: PlantState, forecast: np.ndarray) -> tuple[Plan | None, StepStatus]:
+        """Solve from `state`; returns the new plan (None on failure) and the status."""
+        values = lp_parameters(self.cpb.layout, state, forecast, self.horizon)
+        res = self.lp.solve(values)
+        st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations, res.objective)
+        if not res.ok:
+            return None, st
+        try:
+            cmds = plan_commands(
+                self.net, self.cpb.layout, res.values, values, admit_all=self.settings.strategy == "wdm"
+            )
+        except ValueError as err:  # a plan that cannot be turned into a valid command is a failure
+            st.solver_status = f"bad plan: {err}"
+            return None, st
+        lay = self.cpb.layout
+        density = (res.values["n"] @ lay.layer_region.T) / self.net.length_km
+        return Plan(state.step, cmds, res.objective, res.status, density), st
+
+    def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
+        due = (
+            self.plan is None
+            or self._last_solve_step is None
+            or state.step - self._last_solve_step >= self.control_period
+            or self.plan.command_at(state.step) is None
+        )
+        if due:
+            plan, st = self.solve(state, forecast)
+            self._last_solve_step = state.step
+            if plan is not None:
+                self.plan = plan
+                self.last_status = st
+                return plan.commands[0]
+            held = self.plan.command_at(state.step) if self.plan is not None else None
+            st.source = "fallback-plan" if held is not None else "default"
+            self.last_status = st
+            return held if held is not None else self._default
+        self.last_status = StepStatus(state.step, "plan")
+        return self.plan.command_at(state.step)
+
+
+@dataclass
+class ClosedLoopResult:
+    records: list[StepRecord]
+    metrics: RunMetrics
+    statuses: list[StepStatus]
+    final_state: PlantState
+    build_time_s: float = 0.0
+    solve_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def _solve_times(statuses):
+    return np.array([s.solve_time_s + s.setup_time_s for s in statuses if s.source != "plan"])
+
+
+def run_closed_loop(
+    net: Network,
+    scenario: Scenario,
+    strategy: str = "proposed",
+    horizon: int = 60,
+    control_period: int = 1,
+    solver: SolverSettings | None = None,
+    max_steps: int | None = None,
+    on_step=None,
+    coordinator: Coordinator | None = None,
+) -> ClosedLoopResult:
+    """Rolling horizon on the plant: measure, solve every `control_period` steps, apply."""
+    coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver)
+    plant = Plant(net, scenario)
+    records, statuses = [], []
+    limit = net.max_steps if max_steps is None else max_steps
+    while plant.state.step < limit and not run_is_over(net, scenario, plant.state):
+        forecast = demand_series(net, scenario, plant.state.step, coord.horizon)
+        cmd = coord.command(plant.state, forecast)
+        rec = plant.step(cmd)
+        records.append(rec)
+        statuses.append(coord.last_status)
+        if on_step is not None:
+            on_step(rec, coord.last_status)
+    return ClosedLoopResult(
+        records, summarise(net, records), statuses, plant.state, coord.build_time_s, _solve_times(statuses)
+    )
+
+
+def run_open_loop(
+    net: Network,
+    scenario: Scenario,
+    strategy: str = "proposed",
+    horizon: int | None = None,
+    solver: SolverSettings | None = None,
+    fulfilment: str = "hard",
+) -> ClosedLoopResult:
+    """One solve over the whole run (demand known), its plan executed on the plant.
+
+    `horizon` defaults to the run length `max_run_min`; with `fulfilment="hard"`
+    every EV that requested entry must be connected by the end (eq. C_fulfillment).
+    After the plan ends the plant gets its default command.
+    """
+    H = horizon or net.max_steps
+    coord = Coordinator(net, solver=solver, problem=ProblemSettings(horizon=H, strategy=strategy, fulfilment=fulfilment))
+    coord.control_period = H + 1
+    plant = Plant(net, scenario)
+    forecast = demand_series(net, scenario, 0, H)
+    plan, st = coord.solve(plant.state, forecast)
+    statuses = [st]
+    records = []
+    while plant.state.step < net.max_steps and not run_is_over(net, scenario, plant.state):
+        cmd = plan.command_at(plant.state.step) if plan is not None else None
+        records.append(plant.step(cmd))
+    if plan is None:
+        statuses[0].source = "default"
+    return ClosedLoopResult(
+        records, summarise(net, records), statuses, plant.state, coord.build_time_s, _solve_times(statuses)
+    )

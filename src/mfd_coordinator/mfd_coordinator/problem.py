@@ -1,0 +1,226 @@
+"""The coordinator's linear program (MODEL.md section 4), built once in cvxpy.
+
+Units are vehicles and steps (not veh/h): every flow variable is the number of
+vehicles moved during one step, every state the number present after it, and
+the objective is in vehicle-steps.  That keeps all coefficients near 1 (v_f*T_s/L,
+w*T_s/L, B*T_s), which conditions the problem well.
+
+The data that change from one solve to the next (initial state, demand
+forecast, release schedule of connected EVs) are `cp.Parameter`s that enter
+only the right-hand side, so the problem is DPP, the constraint matrix never
+changes, and a compiled problem is re-solved by setting values.
+
+Strategies (MODEL.md section 5) are restrictions added to the same program:
+``wdm`` penalises buffered vehicles heavily (the plant admits all it can),
+``nc`` lets an EV charge only in its origin region and never cross a boundary
+before charging, ``sp`` allows flow only on shortest-path next hops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from mfd_sim.command import sp_route_shares
+from mfd_sim.network import Network
+
+from .layout import Layout, build_layout
+
+STRATEGIES = ("proposed", "wdm", "nc", "sp")
+
+
+@dataclass(frozen=True)
+class ProblemSettings:
+    horizon: int = 60
+    strategy: str = "proposed"
+    # "penalty": rolling horizon, unfulfilled charging at the horizon's end costs
+    # `unfulfilled_weight` vehicle-steps each; "hard": S^d(T) - S^c(T) = 0 (open loop).
+    fulfilment: str = "penalty"
+    unfulfilled_weight: float | None = None  # default: the horizon length, in steps
+    # wdm: a buffered vehicle costs this many times a vehicle in the network
+    wdm_buffer_weight: float = 1000.0
+
+    def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy: unknown strategy {self.strategy!r} (one of {', '.join(STRATEGIES)})")
+        if not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
+            raise ValueError(f"horizon: must be a positive whole number of steps, got {self.horizon!r}")
+        if self.fulfilment not in ("penalty", "hard"):
+            raise ValueError(f"fulfilment: 'penalty' or 'hard', got {self.fulfilment!r}")
+
+    @property
+    def weight(self) -> float:
+        return float(self.horizon if self.unfulfilled_weight is None else self.unfulfilled_weight)
+
+
+@dataclass
+class LPParameters:
+    """Values of the problem's parameters for one solve (vehicles, flat layouts)."""
+
+    n0: np.ndarray  # (M,)
+    buffer0: np.ndarray  # (O*D*G,)
+    queue0: np.ndarray  # (V,)
+    chargers0: np.ndarray  # (R,) EVs on chargers now
+    demand: np.ndarray  # (H, O*D*G) vehicles requesting entry in each step
+    release: np.ndarray  # (H, V) already connected EVs leaving the charger in each step
+    unfulfilled0: float = 0.0  # S^d(0) - S^c(0)
+
+
+@dataclass(eq=False)
+class CoordinatorProblem:
+    """The compiled LP for one (network, strategy, horizon)."""
+
+    net: Network
+    settings: ProblemSettings
+    layout: Layout
+    problem: cp.Problem
+    params: dict = field(default_factory=dict)
+    vars: dict = field(default_factory=dict)
+
+    def set_parameters(self, values: LPParameters) -> None:
+        for name, p in self.params.items():
+            p.value = np.asarray(getattr(values, name), dtype=float).reshape(p.shape)
+
+
+def _shift_matrix(H: int, taus: np.ndarray) -> sp.csr_matrix:
+    """(H*V, H*V): row (k, v) picks (k - tau_v, v) in a row-major flattened (H, V) array."""
+    V = len(taus)
+    k = np.arange(H)[:, None]
+    v = np.arange(V)[None, :]
+    src_k = k - taus[None, :]
+    ok = src_k >= 0
+    rows = (k * V + v)[ok]
+    cols = (src_k * V + v)[ok]
+    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(H * V, H * V))
+
+
+def restricted_columns(net: Network, lay: Layout, strategy: str) -> tuple[np.ndarray, np.ndarray]:
+    """Edge-layer and EV-layer columns a strategy fixes to zero (transfers, charging)."""
+    no_edge = np.zeros(lay.E * lay.D * lay.G, dtype=bool)
+    no_charge = np.zeros(len(lay.ev_layers), dtype=bool)
+    if strategy == "nc":
+        no_edge |= lay.edge_layer_group >= 1
+        no_charge |= ~np.isin(lay.ev_region_index, net.origins)
+    elif strategy == "sp":
+        on_path = np.repeat(sp_route_shares(net)[:, :, None], lay.G, axis=2).ravel() > 0
+        no_edge |= ~on_path
+    return np.nonzero(no_edge)[0], np.nonzero(no_charge)[0]
+
+
+def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem:
+    lay = build_layout(net)
+    H = settings.horizon
+    R, D, G, O, M = lay.R, lay.D, lay.G, lay.O, lay.M
+    V = len(lay.ev_layers)
+    EDG = lay.E * D * G
+    ODG = O * D * G
+    ts = net.ts_h
+    L = net.length_km
+    src, dst = net.edges[:, 0], net.edges[:, 1]
+    reg_of_layer = np.repeat(np.arange(R), D * G)
+    taus = net.charging_steps[lay.ev_group]
+
+    # parameters (right-hand side only)
+    p = {
+        "n0": cp.Parameter(M, nonneg=True, name="n0"),
+        "buffer0": cp.Parameter(ODG, nonneg=True, name="buffer0"),
+        "queue0": cp.Parameter(V, nonneg=True, name="queue0"),
+        "chargers0": cp.Parameter(R, nonneg=True, name="chargers0"),
+        "demand": cp.Parameter((H, ODG), nonneg=True, name="demand"),
+        "release": cp.Parameter((H, V), nonneg=True, name="release"),
+        "unfulfilled0": cp.Parameter(nonneg=True, name="unfulfilled0"),
+    }
+    # decisions (vehicles per step) and states (vehicles after each step)
+    v = {
+        "n": cp.Variable((H, M), name="n"),
+        "buffer": cp.Variable((H, ODG), name="buffer"),
+        "queue": cp.Variable((H, V), name="queue"),
+        "chargers": cp.Variable((H, R), name="chargers"),
+        "admit": cp.Variable((H, ODG), name="admit"),
+        "transfer": cp.Variable((H, EDG), name="transfer"),
+        "exit": cp.Variable((H, D), name="exit"),
+        "to_station": cp.Variable((H, V), name="to_station"),
+        # connections r^c + w^q: the split into direct (r^c <= arrivals) and from
+        # the queue (w^q <= Q(k)) exists iff connect <= Q(k) + arrivals, which is
+        # Q(k+1) >= 0; one variable and no extra rows instead of two of each.
+        "connect": cp.Variable((H, V), name="connect"),
+    }
+    # Bounds as explicit constraints (not `nonneg=True`), so the compiled problem
+    # keeps the variables' ids and a solution can be mapped back without cvxpy.
+    nonneg = [var >= 0 for var in v.values()]
+    n, buf, que, chg = v["n"], v["buffer"], v["queue"], v["chargers"]
+    adm, x, ex, ch, conn = (v[k] for k in ("admit", "transfer", "exit", "to_station", "connect"))
+
+    def at_start(state, init):
+        """State at the start of steps 0..H-1: the initial value, then steps 1..H-1."""
+        if H == 1:
+            return cp.reshape(init, (1, init.shape[0]), order="C")
+        return cp.vstack([cp.reshape(init, (1, init.shape[0]), order="C"), state[:-1]])
+
+    n_at = at_start(n, p["n0"])
+    buf_at = at_start(buf, p["buffer0"])
+    que_at = at_start(que, p["queue0"])
+    chg_at = at_start(chg, p["chargers0"])
+    shift = _shift_matrix(H, taus)
+    released = p["release"] + cp.reshape(shift @ cp.vec(conn, order="C"), (H, V), order="C")
+
+    T = lambda a: a.T.tocsr()  # noqa: E731  (sparse transpose for right-multiplication)
+    out = x @ T(lay.edge_out) + ch @ T(lay.ev_to_layer) + ex @ T(lay.exit_to_layer)
+    n_hat = n_at @ T(lay.layer_region)
+    vf_ts_l = (net.v_free * ts / L)[reg_of_layer]
+    w_ts_l = net.w_back * ts / L
+    b_ts = net.b_max * ts
+    jam = net.rho_j * L
+    fall = b_ts / (1.0 - net.alpha)
+
+    cons = [
+        # q_rd^l <= v_f rho_rd^l (the free-flow bound per layer; summed it gives q_hat <= v_f rho_hat)
+        out <= cp.multiply(n_at, vf_ts_l[None, :]),
+        # congested branch of the MFD: q_hat <= q_c - w (rho_hat - rho_c)
+        out @ T(lay.layer_region) <= (net.q_c + net.w_back * net.rho_c)[None, :] * ts - cp.multiply(n_hat, w_ts_l[None, :]),
+        # boundary capacity into the receiving region (two linear upper bounds)
+        x @ T(lay.edge_total) <= np.broadcast_to(b_ts[dst], (H, len(dst))),
+        x @ T(lay.edge_total) <= fall[dst][None, :] - cp.multiply(n_hat[:, dst], (fall / jam)[dst][None, :]),
+        # entry capacity of an origin (same law)
+        adm @ T(lay.buffer_origin) <= np.broadcast_to(b_ts[net.origins], (H, O)),
+        adm @ T(lay.buffer_origin)
+        <= fall[net.origins][None, :] - cp.multiply(n_hat[:, net.origins], (fall / jam)[net.origins][None, :]),
+        # pre-entry buffers
+        buf == buf_at + p["demand"] - adm,
+        # regional vehicle balance (eq. density_dyna, in vehicles)
+        n
+        == n_at
+        + x @ T(lay.edge_in - lay.edge_out)
+        - ex @ T(lay.exit_to_layer)
+        - ch @ T(lay.ev_to_layer)
+        + adm @ T(lay.buffer_to_layer)
+        + released @ T(lay.ev_release_to_g0),
+        # charging stations: arrivals join the queue or a charger; Q(k+1) >= 0
+        que == que_at + ch - conn,
+        que @ T(lay.ev_region) <= np.broadcast_to(net.queue, (H, R)),
+        chg == chg_at + conn @ T(lay.ev_region) - released @ T(lay.ev_region),
+        chg <= np.broadcast_to(net.chargers, (H, R)),
+        # jam density (implied by the MFD bound for steps before H; explicit for the last)
+        n @ T(lay.layer_region) <= np.broadcast_to(jam, (H, R)),
+    ]
+    no_edge, no_charge = restricted_columns(net, lay, settings.strategy)
+    if no_edge.size:
+        cons.append(x[:, no_edge] == 0)
+    if no_charge.size:
+        cons.append(ch[:, no_charge] == 0)
+
+    in_system = cp.sum(n) + cp.sum(buf) + cp.sum(que) + cp.sum(chg)
+    ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
+    unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
+    objective = in_system
+    if settings.strategy == "wdm":
+        objective = objective + settings.wdm_buffer_weight * cp.sum(buf)
+    if settings.fulfilment == "hard":
+        cons.append(unfulfilled == 0)
+    else:
+        objective = objective + settings.weight * unfulfilled
+    problem = cp.Problem(cp.Minimize(objective), cons + nonneg)
+    return CoordinatorProblem(net=net, settings=settings, layout=lay, problem=problem, params=p, vars=v)

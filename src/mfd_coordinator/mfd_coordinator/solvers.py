@@ -1,0 +1,249 @@
+"""Solver routes for the compiled LP, all selectable by name.
+
+cvxpy compiles the DPP problem once; each solve re-applies the parameter
+values (about a millisecond) to get the conic data ``A x + s = b`` with
+``s`` in {0}^z x R_+^l.  Routes:
+
+* ``highs`` (default): the data are handed to HiGHS directly; singleton rows
+  become column bounds, the matrix is passed once and kept, and each re-solve
+  only changes bounds, so dual simplex starts from the previous optimal basis
+  (still dual feasible: the cost and the matrix never change);
+* ``highs-ipm``: HiGHS interior point on the same model, cold every time;
+* ``clarabel``: Clarabel on the extracted data (``clarabel.DefaultSolver``);
+* ``cvxpy-clarabel`` / ``cvxpy-highs``: the plain ``problem.solve`` routes.
+
+Every route returns a `SolveResult` with the variables as arrays and a
+status; it never raises for solver trouble (the caller falls back).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from .problem import CoordinatorProblem, LPParameters
+
+ROUTES = ("highs", "highs-ipm", "clarabel", "cvxpy-clarabel", "cvxpy-highs")
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    route: str = "highs"
+    time_limit_s: float = 60.0
+    tolerance: float = 1e-7
+    # first solve of the warm-started route: "ipm" (then crossover for a basis) or "simplex"
+    first_solve: str = "simplex"
+    threads: int = 1
+
+    def __post_init__(self):
+        if self.route not in ROUTES:
+            raise ValueError(f"route: unknown solver route {self.route!r} (one of {', '.join(ROUTES)})")
+        if not self.time_limit_s > 0:
+            raise ValueError(f"time_limit_s: must be positive, got {self.time_limit_s!r}")
+
+
+@dataclass
+class SolveResult:
+    status: str  # "optimal" or the reason it is not
+    ok: bool
+    objective: float = float("nan")
+    solve_time_s: float = 0.0  # solver only
+    setup_time_s: float = 0.0  # parameter application and data update
+    iterations: int = 0
+    values: dict = field(default_factory=dict)  # variable name -> array (H, ...)
+
+
+class LPSolver:
+    """Solves one compiled problem again and again with new parameter values."""
+
+    def __init__(self, cpb: CoordinatorProblem, settings: SolverSettings | None = None):
+        self.cpb = cpb
+        self.settings = settings or SolverSettings()
+        self._highs = None
+        self._clarabel = None
+        self._solved_once = False
+        self._extract_structure()
+
+    # -- data extraction -------------------------------------------------------------
+    def _problem_data(self):
+        data, _, inv = self.cpb.problem.get_problem_data(cp.CLARABEL)
+        return data, inv
+
+    def _extract_structure(self):
+        data, inv = self._problem_data()
+        stuffing = next(i for i in inv if type(i).__name__ == "InverseData" and hasattr(i, "minimize"))
+        self._offsets = {}
+        for name, var in self.cpb.vars.items():
+            self._offsets[name] = (stuffing.var_offsets[var.id], var.shape)
+        A = data["A"].tocsr()
+        self._A = A
+        z, nl = data["dims"].zero, data["dims"].nonneg
+        self._z = z
+        m, nv = A.shape
+        if z + nl != m:
+            raise RuntimeError("LP expected: only zero and non-negative cones")
+        nnz_row = np.diff(A.indptr)
+        ineq = np.arange(z, m)
+        single = ineq[nnz_row[ineq] == 1]
+        self._single_rows = single
+        self._single_cols = A.indices[A.indptr[single]]
+        self._single_coef = A.data[A.indptr[single]]
+        self._keep = np.setdiff1d(np.arange(m), single)
+        self._Ak = A[self._keep].tocsc()
+        self._n = nv
+
+    def sizes(self) -> dict:
+        return {
+            "variables": int(self._n),
+            "constraints": int(self._A.shape[0]),
+            "nonzeros": int(self._A.nnz),
+            "rows_after_bounds": int(len(self._keep)),
+        }
+
+    def _bounds(self, b):
+        lb = np.full(self._n, -np.inf)
+        ub = np.full(self._n, np.inf)
+        lim = b[self._single_rows] / self._single_coef
+        pos = self._single_coef > 0
+        np.minimum.at(ub, self._single_cols[pos], lim[pos])
+        np.maximum.at(lb, self._single_cols[~pos], lim[~pos])
+        bk = b[self._keep]
+        rl = np.where(self._keep < self._z, bk, -np.inf)
+        return lb, ub, rl, bk
+
+    def _unpack(self, x) -> dict:
+        out = {}
+        for name, (off, shape) in self._offsets.items():
+            size = int(np.prod(shape))
+            out[name] = np.asarray(x[off : off + size]).reshape(shape, order="F")
+        return out
+
+    # -- routes ----------------------------------------------------------------------
+    def solve(self, values: LPParameters) -> SolveResult:
+        t0 = time.perf_counter()
+        try:
+            self.cpb.set_parameters(values)
+            route = self.settings.route
+            if route.startswith("cvxpy-"):
+                return self._solve_cvxpy(route, t0)
+            data, _ = self._problem_data()
+            if route == "clarabel":
+                return self._solve_clarabel(data, t0)
+            return self._solve_highs(data, t0, warm=(route == "highs"))
+        except Exception as err:  # noqa: BLE001 -- any solver trouble becomes a status
+            return SolveResult(status=f"error: {type(err).__name__}: {err}", ok=False,
+                               solve_time_s=time.perf_counter() - t0)
+
+    def _solve_highs(self, data, t0, warm: bool) -> SolveResult:
+        import highspy
+
+        lb, ub, rl, ru = self._bounds(data["b"])
+        h = self._highs if warm else None
+        if h is None:
+            h = highspy.Highs()
+            h.setOptionValue("output_flag", False)
+            h.setOptionValue("threads", self.settings.threads)
+            h.setOptionValue("primal_feasibility_tolerance", self.settings.tolerance)
+            h.setOptionValue("dual_feasibility_tolerance", self.settings.tolerance)
+            lp = highspy.HighsLp()
+            lp.num_col_ = self._n
+            lp.num_row_ = len(self._keep)
+            lp.col_cost_ = data["c"]
+            lp.col_lower_ = lb
+            lp.col_upper_ = ub
+            lp.row_lower_ = rl
+            lp.row_upper_ = ru
+            lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+            lp.a_matrix_.start_ = self._Ak.indptr
+            lp.a_matrix_.index_ = self._Ak.indices
+            lp.a_matrix_.value_ = self._Ak.data
+            h.passModel(lp)
+            if warm:
+                self._highs = h
+        else:
+            h.changeColsBounds(self._n, np.arange(self._n, dtype=np.int32), lb, ub)
+            h.changeRowsBounds(len(self._keep), np.arange(len(self._keep), dtype=np.int32), rl, ru)
+        if not warm:
+            h.setOptionValue("solver", "ipm")
+            h.setOptionValue("run_crossover", "off")
+        elif not self._solved_once and self.settings.first_solve == "ipm":
+            h.setOptionValue("solver", "ipm")
+            h.setOptionValue("run_crossover", "on")
+        else:
+            h.setOptionValue("solver", "simplex")
+            h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
+        h.setOptionValue("time_limit", float(self.settings.time_limit_s))
+        t1 = time.perf_counter()
+        h.run()
+        t2 = time.perf_counter()
+        status = h.getModelStatus()
+        info = h.getInfo()
+        ok = status == highspy.HighsModelStatus.kOptimal
+        if not ok and warm:
+            self._highs = None  # a failed warm start leaves an unknown basis: start cold next time
+        res = SolveResult(
+            status="optimal" if ok else h.modelStatusToString(status).lower(),
+            ok=ok,
+            objective=float(info.objective_function_value + data.get("offset", 0.0)) if ok else float("nan"),
+            solve_time_s=t2 - t1,
+            setup_time_s=t1 - t0,
+            iterations=int(info.simplex_iteration_count + info.ipm_iteration_count),
+        )
+        if ok:
+            self._solved_once = True
+            res.values = self._unpack(np.asarray(h.getSolution().col_value))
+        return res
+
+    def _solve_clarabel(self, data, t0) -> SolveResult:
+        import clarabel
+
+        A = data["A"].tocsc()
+        P = sp.csc_matrix((self._n, self._n))
+        cones = [clarabel.ZeroConeT(self._z), clarabel.NonnegativeConeT(A.shape[0] - self._z)]
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.time_limit = float(self.settings.time_limit_s)
+        st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = self.settings.tolerance
+        t1 = time.perf_counter()
+        solver = clarabel.DefaultSolver(P, data["c"], A, data["b"], cones, st)
+        sol = solver.solve()
+        t2 = time.perf_counter()
+        status = str(sol.status)
+        ok = status in ("Solved", "SolverStatus.Solved")
+        res = SolveResult(
+            status="optimal" if ok else status.lower(),
+            ok=ok,
+            objective=float(sol.obj_val + data.get("offset", 0.0)) if ok else float("nan"),
+            solve_time_s=t2 - t1,
+            setup_time_s=t1 - t0,
+            iterations=int(sol.iterations),
+        )
+        if ok:
+            res.values = self._unpack(np.asarray(sol.x))
+        return res
+
+    def _solve_cvxpy(self, route, t0) -> SolveResult:
+        prob = self.cpb.problem
+        if route == "cvxpy-highs":
+            opts = {"solver": "ipm", "run_crossover": "off", "time_limit": float(self.settings.time_limit_s)}
+            prob.solve(solver=cp.HIGHS, highs_options=opts)
+        else:
+            prob.solve(solver=cp.CLARABEL, time_limit=float(self.settings.time_limit_s))
+        t1 = time.perf_counter()
+        ok = prob.status == cp.OPTIMAL
+        stats = prob.solver_stats
+        res = SolveResult(
+            status="optimal" if ok else str(prob.status),
+            ok=ok,
+            objective=float(prob.value) if ok else float("nan"),
+            solve_time_s=float(stats.solve_time or (t1 - t0)),
+            setup_time_s=max(0.0, (t1 - t0) - float(stats.solve_time or 0.0)),
+            iterations=int(stats.num_iters or 0),
+        )
+        if ok:
+            res.values = {name: np.asarray(var.value) for name, var in self.cpb.vars.items()}
+        return res
