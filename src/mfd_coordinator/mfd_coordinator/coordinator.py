@@ -160,12 +160,15 @@ def run_open_loop(
     horizon: int | None = None,
     solver: SolverSettings | None = None,
     fulfilment: str = "hard",
+    on_step=None,
 ) -> ClosedLoopResult:
     """One solve over the whole run (demand known), its plan executed on the plant.
 
     `horizon` defaults to the run length `max_run_min`; with `fulfilment="hard"`
     every EV that requested entry must be connected by the end (eq. C_fulfillment).
-    After the plan ends the plant gets its default command.
+    After the plan ends the plant gets its default command.  `on_step(record,
+    status)`, if given, is called after every plant step; `status` is the
+    solve's status on the first step and None after it.
     """
     H = horizon or net.max_steps
     coord = Coordinator(net, solver=solver, problem=ProblemSettings(horizon=H, strategy=strategy, fulfilment=fulfilment))
@@ -178,6 +181,8 @@ def run_open_loop(
     while plant.state.step < net.max_steps and not run_is_over(net, scenario, plant.state):
         cmd = plan.command_at(plant.state.step) if plan is not None else None
         records.append(plant.step(cmd))
+        if on_step is not None:
+            on_step(records[-1], st if len(records) == 1 else None)
     if plan is None:
         statuses[0].source = "default"
     return ClosedLoopResult(
