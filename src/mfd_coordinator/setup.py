@@ -10,13 +10,16 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy"],
+    install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy", "matplotlib", "tqdm"],
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
     maintainer_email="maintainers@mfd-coordinator.org",
     description="Convex optimal-control coordinator (LP, rolling horizon) for regional traffic with EV charging, and its ROS 2 node.",
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            "mfd-experiment = mfd_coordinator.experiments.cli:main",
+            "mfd-report = mfd_coordinator.experiments.cli:report_main",
+        ],
     },
 )

@@ -1,0 +1,21 @@
+"""The case-study experiment (paper Section IV): `mfd-experiment` and `mfd-report`.
+
+Modules: `runs` (one run, many in parallel, progress bars), `outputs` (files,
+metrics table, recomputation from trajectories, provenance), `figures` (PNG
+figures), `cli` (the two commands).  Usage: docs/experiments.md.
+"""
+
+from .cli import compare_rows, main, recompute_rows, report_main
+from .outputs import metrics_from_trajectory
+from .runs import RunSpec, execute_run, run_all
+
+__all__ = [
+    "RunSpec",
+    "compare_rows",
+    "execute_run",
+    "main",
+    "metrics_from_trajectory",
+    "recompute_rows",
+    "report_main",
+    "run_all",
+]

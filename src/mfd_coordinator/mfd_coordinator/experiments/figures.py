@@ -1,0 +1,377 @@
+"""The case-study figures (PNG, matplotlib Agg), drawn from saved trajectories.
+
+* ``times.png``: average travel / waiting / total time per vehicle, grouped
+  bars per strategy, one panel per scenario, the total written above its bar
+  (the paper's Fig. ATS);
+* ``density.png``: density heatmaps region x time, rows = strategies,
+  columns = scenarios, one shared colour bar in veh/km (Fig. rho);
+* ``stations.png``: charging-station occupancy rate C/C_bar and queue per
+  region over time, heaviest scenario run, for proposed / wdm / sp (Fig. CS_Q);
+* ``network.png``: the regions, their adjacency, origins and destinations;
+* ``vehicles.png``: vehicles in buffers, network and charging queues over time.
+
+Every function takes ``runs``: {(scenario, strategy): trajectory dict}; runs
+that are missing or failed leave a marked gap, never an error.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch, Wedge  # noqa: E402
+
+from mfd_sim.network import Network  # noqa: E402
+
+STRATEGY_LABEL = {"proposed": "Proposed", "wdm": "WDM", "nc": "NC", "sp": "SP"}
+STRATEGY_COLOUR = {"proposed": "#1f77b4", "wdm": "#ff7f0e", "nc": "#2ca02c", "sp": "#d62728"}
+BAR_COLOURS = {"travel": "#4c72b0", "waiting": "#dd8452", "total": "#7f7f7f"}
+ORIGIN_COLOUR = "#f28e2b"  # orange, as in the paper
+DEST_COLOUR = "#59a14f"  # green
+RUN_OVER_COLOUR = "0.85"  # heatmap background after a run has ended
+DPI = 130
+
+plt.rcParams.update({"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "figure.dpi": DPI})
+
+
+def _label(strategy: str) -> str:
+    return STRATEGY_LABEL.get(strategy, strategy)
+
+
+def _colour(strategy: str, i: int) -> str:
+    return STRATEGY_COLOUR.get(strategy, f"C{(i + 4) % 10}")
+
+
+def _scenario_title(net: Network | None, name: str) -> str:
+    if net is not None and name in net.scenarios:
+        return f"{name} ({net.scenarios[name].mean_veh_per_h:g} veh/h mean)"
+    return name
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI, bbox_inches="tight", metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def _region_ticks(ax, ids, axis="y"):
+    R = len(ids)
+    step = 1 if R <= 20 else int(np.ceil(R / 20))
+    pos = np.arange(1, R + 1)[::step]
+    labels = [str(ids[p - 1]) for p in pos]
+    (ax.set_yticks if axis == "y" else ax.set_xticks)(pos)
+    (ax.set_yticklabels if axis == "y" else ax.set_xticklabels)(labels, fontsize=8 if R > 10 else 9)
+
+
+def _missing(ax, text="not run"):
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4", fontsize=11)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for s in ax.spines.values():
+        s.set_color("0.8")
+
+
+# -- times.png ----------------------------------------------------------------------
+
+
+def times_figure(path: Path, rows: list[dict], scenarios: list[str], strategies: list[str], net: Network | None = None):
+    by = {(r["scenario"], r["strategy"]): r for r in rows}
+    n = max(1, len(scenarios))
+    width_per = max(3.6, 1.05 * len(strategies) + 1.2)
+    fig, axes = plt.subplots(1, n, figsize=(width_per * n, 4.2), squeeze=False)
+    w = 0.26
+    for c, sc in enumerate(scenarios):
+        ax = axes[0, c]
+        top = 0.0
+        x = np.arange(len(strategies))
+        for i, st in enumerate(strategies):
+            r = by.get((sc, st))
+            if r is None or r.get("error") or r.get("avg_total_min") is None:
+                ax.text(i, 0, "n/a" if r is None else "failed", ha="center", va="bottom", color="0.4")
+                continue
+            vals = [r["avg_travel_min"], r["avg_waiting_min"], r["avg_total_min"]]
+            for j, (kind, v) in enumerate(zip(("travel", "waiting", "total"), vals)):
+                ax.bar(i + (j - 1) * w, v, w, color=BAR_COLOURS[kind], edgecolor="white", linewidth=0.5)
+            ax.text(i + w, vals[2], f"{vals[2]:.1f}", ha="center", va="bottom", fontsize=9, fontweight="bold")
+            top = max(top, *vals)
+        ax.set_xticks(x)
+        ticks = []
+        for st in strategies:
+            r = by.get((sc, st))
+            cut = r is not None and not r.get("error") and not r.get("all_exited", True)
+            ticks.append(_label(st) + ("\n(run cut)" if cut else ""))
+        ax.set_xticklabels(ticks)
+        ax.set_xlim(-0.6, len(strategies) - 0.4)
+        ax.set_ylim(0, top * 1.15 if top > 0 else 1.0)
+        ax.set_title(_scenario_title(net, sc))
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_axisbelow(True)
+        if c == 0:
+            ax.set_ylabel("average time per vehicle [min]")
+    handles = [Patch(color=BAR_COLOURS[k], label=lab) for k, lab in
+               (("travel", "travel (in network)"), ("waiting", "waiting (buffer + charging queue)"),
+                ("total", "total = travel + waiting"))]
+    fig.legend(handles=handles, loc="lower center", ncol=3, frameon=False, bbox_to_anchor=(0.5, -0.02))
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    return _save(fig, path)
+
+
+# -- heatmaps -----------------------------------------------------------------------
+
+
+def _duration(runs: dict) -> float:
+    d = [float(t["time_min"][-1]) for t in runs.values() if t is not None and len(t["time_min"])]
+    return max(d, default=1.0)
+
+
+def _heat(ax, traj, values, R, t_end, norm_kw, cmap):
+    ts_min = float(traj["sampling_time_s"]) / 60.0
+    steps = values.shape[0]
+    ax.set_facecolor(RUN_OVER_COLOUR)
+    return ax.imshow(
+        values.T, aspect="auto", origin="lower", interpolation="nearest", cmap=cmap,
+        extent=(0.0, steps * ts_min, 0.5, R + 0.5), **norm_kw,
+    )
+
+
+def density_figure(path: Path, runs: dict, scenarios: list[str], strategies: list[str], net: Network):
+    ids = net.region_ids
+    R = net.n_regions
+    t_end = _duration(runs)
+    present = [t for t in runs.values() if t is not None and t["density"].size]
+    vmax = max([float(t["density"].max()) for t in present] + [float(net.rho_c.max())])
+    vmax = float(np.ceil(vmax / 5.0) * 5.0)
+    nr, nc = max(1, len(strategies)), max(1, len(scenarios))
+    fig, axes = plt.subplots(nr, nc, figsize=(3.9 * nc + 1.4, 0.16 * R * nr + 1.1 * nr + 0.9),
+                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    im = None
+    for i, st in enumerate(strategies):
+        for j, sc in enumerate(scenarios):
+            ax = axes[i, j]
+            traj = runs.get((sc, st))
+            if traj is None or not traj["density"].size:
+                _missing(ax, "not run" if (sc, st) not in runs else "failed")
+            else:
+                im = _heat(ax, traj, traj["density"], R, t_end, {"vmin": 0.0, "vmax": vmax}, "viridis")
+                ax.set_xlim(0, t_end)
+                _region_ticks(ax, ids)
+            if i == 0:
+                ax.set_title(_scenario_title(net, sc))
+            if j == 0:
+                ax.set_ylabel(f"{_label(st)}\nregion")
+            if i == nr - 1:
+                ax.set_xlabel("time [min]")
+    if im is not None:
+        cb = fig.colorbar(im, ax=axes, shrink=min(1.0, 0.35 + 0.2 * nr), aspect=25)
+        rc = float(net.rho_c.max())
+        cb.ax.axhline(rc, color="white", linewidth=2)
+        cb.set_label(f"density ρ [veh/km]   (white line: critical density $\\rho_c$ = {rc:g})")
+    fig.suptitle("Regional density over time (grey: run already over)")
+    return _save(fig, path)
+
+
+STATION_STRATEGIES = ("proposed", "wdm", "sp")
+
+
+def heaviest_scenario(net: Network, scenarios: list[str]) -> str | None:
+    if not scenarios:
+        return None
+    if "heavy" in scenarios:
+        return "heavy"
+    return max(scenarios, key=lambda s: (net.scenarios[s].mean_veh_per_h if s in net.scenarios else 0.0))
+
+
+def stations_figure(path: Path, runs: dict, scenarios: list[str], strategies: list[str], net: Network):
+    ids, R = net.region_ids, net.n_regions
+    sc = heaviest_scenario(net, [s for s in scenarios if any((s, t) in runs for t in strategies)] or scenarios)
+    rows = [s for s in STATION_STRATEGIES if s in strategies]
+    note = ""
+    if not rows:  # none of the paper's three: show what was run rather than nothing
+        rows = list(strategies)
+        note = " (proposed / wdm / sp not run)"
+    t_end = _duration({k: v for k, v in runs.items() if k[0] == sc})
+    qmax = max(float(net.queue.max()), 1e-9)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cbar = np.where(net.chargers > 0, net.chargers, np.nan)
+    fig, axes = plt.subplots(len(rows), 2, figsize=(10.5, 0.16 * R * len(rows) + 1.1 * len(rows) + 0.9),
+                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    ims = [None, None]
+    for i, st in enumerate(rows):
+        traj = runs.get((sc, st))
+        for j in range(2):
+            ax = axes[i, j]
+            if traj is None or not traj["charging"].size:
+                _missing(ax, "not run" if (sc, st) not in runs else "failed")
+            elif j == 0:
+                occ = traj["charging"] / cbar
+                ims[0] = _heat(ax, traj, occ, R, t_end, {"vmin": 0.0, "vmax": 1.0}, "YlOrRd")
+            else:
+                ims[1] = _heat(ax, traj, traj["queue"], R, t_end, {"vmin": 0.0, "vmax": qmax}, "PuBu")
+            if traj is not None and traj["charging"].size:
+                ax.set_xlim(0, t_end)
+                _region_ticks(ax, ids)
+            if j == 0:
+                ax.set_ylabel(f"{_label(st)}\nregion")
+            if i == 0:
+                ax.set_title(["charger occupancy C / C̄", "charging queue Q"][j])
+            if i == len(rows) - 1:
+                ax.set_xlabel("time [min]")
+    if ims[0] is not None:
+        fig.colorbar(ims[0], ax=axes[:, 0], aspect=25).set_label("occupancy rate C / C̄ [-]")
+    if ims[1] is not None:
+        fig.colorbar(ims[1], ax=axes[:, 1], aspect=25).set_label(f"queued EVs [veh]  (queue capacity Q̄ = {qmax:g})")
+    fig.suptitle(f"Charging stations, {_scenario_title(net, sc) if sc else 'no run'}{note}"
+                 " (grey: run already over)")
+    return _save(fig, path)
+
+
+# -- vehicles.png -------------------------------------------------------------------
+
+
+def vehicles_figure(path: Path, runs: dict, scenarios: list[str], strategies: list[str], net: Network):
+    quantities = (("in_buffers", "in pre-entry buffers [veh]"), ("in_network", "in the network [veh]"),
+                  ("in_queues", "in charging queues [veh]"))
+    nc = max(1, len(scenarios))
+    fig, axes = plt.subplots(len(quantities), nc, figsize=(4.2 * nc, 7.2), squeeze=False, sharex=True)
+    t_end = _duration(runs)
+    for j, sc in enumerate(scenarios):
+        for i, (key, lab) in enumerate(quantities):
+            ax = axes[i, j]
+            for k, st in enumerate(strategies):
+                traj = runs.get((sc, st))
+                if traj is not None and traj[key].size:
+                    ax.plot(traj["time_min"], traj[key], color=_colour(st, k), label=_label(st), linewidth=1.4)
+            ax.set_xlim(0, t_end)
+            top = max([float(np.max(runs[(sc, st)][key], initial=0.0)) for st in strategies
+                       if runs.get((sc, st)) is not None] + [0.0])
+            ax.set_ylim(0, max(1.0, 1.05 * top))  # float dust (1e-16 veh) reads as zero
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_ylabel(lab)
+            if i == 0:
+                ax.set_title(_scenario_title(net, sc))
+            if i == len(quantities) - 1:
+                ax.set_xlabel("time [min]")
+    handles = [Line2D([], [], color=_colour(s, k), label=_label(s), linewidth=2) for k, s in enumerate(strategies)]
+    fig.legend(handles=handles, loc="lower center", ncol=max(1, len(handles)), frameon=False,
+               bbox_to_anchor=(0.5, -0.01))
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    return _save(fig, path)
+
+
+# -- network.png --------------------------------------------------------------------
+
+
+def grid_shape(net: Network) -> tuple[int, int] | None:
+    """(rows, cols) if the region ids are 1..R numbered row by row and every
+    edge joins grid neighbours; else None."""
+    ids = net.region_ids
+    R = len(ids)
+    if not all(isinstance(i, int) and not isinstance(i, bool) for i in ids) or sorted(ids) != list(range(1, R + 1)):
+        return None
+    pairs = [(ids[a], ids[b]) for a, b in net.edges if a < b] + [(ids[b], ids[a]) for a, b in net.edges if a > b]
+    shapes = [(R // c, c) for c in range(1, R + 1) if R % c == 0]
+    shapes.sort(key=lambda rc: (abs(rc[0] - rc[1]), rc[0]))  # squarest first, then wider
+    for rows, cols in shapes:
+        ok = True
+        for a, b in pairs:
+            (ra, ca), (rb, cb) = divmod(a - 1, cols), divmod(b - 1, cols)
+            if abs(ra - rb) + abs(ca - cb) != 1:
+                ok = False
+                break
+        if ok:
+            return rows, cols
+    return None
+
+
+def layout_positions(net: Network) -> np.ndarray:
+    """(R, 2) node positions: the grid if there is one, else a deterministic
+    force-directed layout started from a circle."""
+    R = net.n_regions
+    shape = grid_shape(net)
+    if shape is not None:
+        rows, cols = shape
+        return np.array([[(i - 1) % cols, -((i - 1) // cols)] for i in net.region_ids], dtype=float)
+    ang = 2 * np.pi * np.arange(R) / max(R, 1)
+    pos = np.c_[np.cos(ang), np.sin(ang)]
+    if R <= 2:
+        return pos
+    k = 2.0 / np.sqrt(R)
+    temp = 0.2
+    for _ in range(300):  # Fruchterman-Reingold, no randomness
+        delta = pos[:, None, :] - pos[None, :, :]
+        dist = np.maximum(np.linalg.norm(delta, axis=-1), 1e-3)
+        disp = (delta / dist[..., None] * (k * k / dist)[..., None]).sum(axis=1)
+        for a, b in net.edges:
+            d = pos[a] - pos[b]
+            n = max(np.linalg.norm(d), 1e-3)
+            disp[a] -= d / n * (n * n / k) / 2
+        length = np.maximum(np.linalg.norm(disp, axis=1), 1e-9)
+        pos += disp / length[:, None] * np.minimum(length, temp)[:, None]
+        temp *= 0.985
+    pos -= pos.mean(axis=0)
+    return pos / max(np.abs(pos).max(), 1e-9)
+
+
+def network_figure(path: Path, net: Network):
+    pos = layout_positions(net)
+    R = net.n_regions
+    span = np.ptp(pos, axis=0) if R > 1 else np.array([1.0, 1.0])
+    size = np.clip(span * 1.5 + 2.0, 3.0, 9.0)
+    fig, ax = plt.subplots(figsize=(size[0] + 2.6, size[1] + 0.6))
+    if grid_shape(net) is not None or R < 2:
+        radius = 0.28
+    else:  # keep nodes apart whatever the layout
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(R) * 1e9
+        radius = min(0.3 * float(d.min()), 0.2 * float(span.max()))
+    for a, b in net.edges:
+        if a < b:
+            ax.plot(*pos[[a, b]].T, color="0.55", linewidth=2.0, zorder=1)
+    orig, dest = set(net.origins.tolist()), set(net.destinations.tolist())
+    for r in range(R):
+        x, y = pos[r]
+        if r in orig and r in dest:
+            ax.add_patch(Wedge((x, y), radius, 90, 270, facecolor=ORIGIN_COLOUR, edgecolor="k", zorder=2))
+            ax.add_patch(Wedge((x, y), radius, -90, 90, facecolor=DEST_COLOUR, edgecolor="k", zorder=2))
+        else:
+            colour = ORIGIN_COLOUR if r in orig else DEST_COLOUR if r in dest else "#e8e8e8"
+            ax.add_patch(plt.Circle((x, y), radius, facecolor=colour, edgecolor="k", zorder=2))
+        ax.text(x, y, str(net.region_ids[r]), ha="center", va="center", fontsize=11, fontweight="bold", zorder=3)
+    handles = [
+        Patch(facecolor=ORIGIN_COLOUR, edgecolor="k", label="origin (demand enters)"),
+        Patch(facecolor=DEST_COLOUR, edgecolor="k", label="destination (vehicles exit)"),
+        Patch(facecolor="#e8e8e8", edgecolor="k", label="other region"),
+        Line2D([], [], color="0.55", linewidth=2, label="boundary (adjacency)"),
+    ]
+    if orig & dest:
+        handles.insert(2, Patch(facecolor="white", edgecolor="k", label="half orange, half green: both"))
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    pad = radius * 1.6
+    ax.set_xlim(pos[:, 0].min() - pad, pos[:, 0].max() + pad)
+    ax.set_ylim(pos[:, 1].min() - pad, pos[:, 1].max() + pad)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    L = float(net.length_km.mean())
+    ax.set_title(
+        f"{net.name}: {R} regions, {len(net.edges) // 2} boundaries\n"
+        f"C̄ = {net.chargers.max():g} chargers, Q̄ = {net.queue.max():g} queue places per region, L = {L:g} km",
+        fontsize=10,
+    )
+    return _save(fig, path)
+
+
+def all_figures(out: Path, net: Network, rows: list[dict], runs: dict, scenarios: list[str],
+                strategies: list[str]) -> list[Path]:
+    out = Path(out)
+    return [
+        times_figure(out / "times.png", rows, scenarios, strategies, net),
+        density_figure(out / "density.png", runs, scenarios, strategies, net),
+        stations_figure(out / "stations.png", runs, scenarios, strategies, net),
+        vehicles_figure(out / "vehicles.png", runs, scenarios, strategies, net),
+        network_figure(out / "network.png", net),
+    ]

@@ -1,0 +1,355 @@
+"""What an experiment writes: trajectories (npz), the metrics table, run_info.json.
+
+Layout of an output directory::
+
+    DIR/metrics.csv, metrics.json, metrics.md   one row per (scenario, strategy)
+    DIR/run_info.json                           command, options, seed, git, versions, machine
+    DIR/config.yaml                             the network file the runs used (verbatim copy)
+    DIR/runs/<scenario>__<strategy>.npz         per-step trajectory of every run
+    DIR/*.png                                   figures (see figures.py)
+
+`metrics_from_trajectory` recomputes the model metrics of a row from its saved
+trajectory alone (independently of `mfd_sim.metrics.summarise`, which made the
+table); `mfd-report --check` and the tests compare the two.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+RUNS_DIR = "runs"
+CONFIG_COPY = "config.yaml"
+
+# Table columns, in order.  MODEL_COLUMNS are determined by the model and the
+# options (identical for the same config and seed); TIMING_COLUMNS are wall
+# clock and differ from run to run.
+KEY_COLUMNS = ["scenario", "strategy", "mode", "horizon", "control_period", "solver"]
+MODEL_COLUMNS = [
+    "steps",
+    "all_exited",
+    "vehicles_requested",
+    "vehicles_exited",
+    "vehicles_remaining",
+    "avg_travel_min",
+    "avg_waiting_min",
+    "avg_buffer_min",
+    "avg_queue_min",
+    "avg_total_min",
+    "avg_charging_min",
+    "total_time_spent_veh_h",
+    "max_buffer_veh",
+    "max_queue_veh",
+    "max_density_veh_km",
+    "conservation_max_rel_error",
+    "solves",
+    "solver_failures",
+]
+TIMING_COLUMNS = [
+    "solve_time_median_s",
+    "solve_time_max_s",
+    "solve_time_total_s",
+    "build_time_s",
+    "wall_time_s",
+]
+COLUMNS = KEY_COLUMNS + MODEL_COLUMNS + TIMING_COLUMNS + ["error"]
+
+_INT_COLUMNS = {"horizon", "control_period", "steps", "solves", "solver_failures"}
+_BOOL_COLUMNS = {"all_exited"}
+_STR_COLUMNS = {"scenario", "strategy", "mode", "solver", "error"}
+
+# Per-step arrays of a trajectory file (shape (steps,) unless noted).
+TRAJECTORY_KEYS = (
+    "step",  # step index k (the record describes what happened during step k)
+    "time_min",  # end of the step, minutes since the start
+    "density",  # (steps, R) veh/km after the step
+    "queue",  # (steps, R) EVs queued at each station
+    "charging",  # (steps, R) EVs on chargers
+    "in_network",
+    "in_buffers",
+    "in_queues",
+    "on_chargers",
+    "demand",  # vehicles that requested entry during the step
+    "admitted",
+    "exited",
+    "conservation_rel_error",
+    "solved",  # bool: the coordinator solved an LP for this step
+    "solve_time_s",  # solver + setup time of that solve (0 where none)
+    "source",  # str: solve / plan / fallback-plan / default
+    "solver_status",  # str
+)
+
+
+FAILED_SOURCES = ("fallback-plan", "default")  # a solve that gave no usable plan
+
+
+def run_key(scenario: str, strategy: str) -> str:
+    return f"{scenario}__{strategy}"
+
+
+def trajectory_path(out: Path, scenario: str, strategy: str) -> Path:
+    return Path(out) / RUNS_DIR / f"{run_key(scenario, strategy)}.npz"
+
+
+def save_trajectory(path: Path, traj: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in traj.items()})
+    os.replace(tmp, path)
+
+
+def load_trajectory(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in z.files}
+    for k, v in list(out.items()):
+        if v.ndim == 0:  # run metadata saved as 0-d arrays
+            out[k] = v.item()
+    return out
+
+
+def _median(x: np.ndarray) -> float:
+    return float(np.median(x)) if x.size else 0.0
+
+
+def metrics_from_trajectory(traj: dict) -> dict:
+    """The model and solver-time columns of a row, from a saved trajectory alone."""
+    ts_h = float(traj["sampling_time_s"]) / 3600.0
+    demand = np.asarray(traj["demand"], dtype=float)
+    requested = float(demand.sum())
+    exited = float(np.asarray(traj["exited"], dtype=float).sum())
+    per_veh_min = 60.0 * ts_h / requested if requested > 0 else 0.0
+    net_, buf, que, chg = (float(np.sum(traj[k])) for k in ("in_network", "in_buffers", "in_queues", "on_chargers"))
+    steps = int(demand.size)
+    solved = np.asarray(traj["solved"], dtype=bool)
+    times = np.asarray(traj["solve_time_s"], dtype=float)[solved]
+    source = np.asarray(traj["source"]).astype(str)
+    present_end = (
+        float(traj["in_network"][-1] + traj["in_buffers"][-1] + traj["in_queues"][-1] + traj["on_chargers"][-1])
+        if steps
+        else 0.0
+    )
+    demand_over = steps * float(traj["sampling_time_s"]) / 60.0 >= float(traj["demand_end_min"])
+    return {
+        "steps": steps,
+        "all_exited": bool(demand_over and present_end <= 1e-6 * max(1.0, requested)),
+        "vehicles_requested": requested,
+        "vehicles_exited": exited,
+        "vehicles_remaining": present_end,
+        "avg_travel_min": net_ * per_veh_min,
+        "avg_waiting_min": (buf + que) * per_veh_min,
+        "avg_buffer_min": buf * per_veh_min,
+        "avg_queue_min": que * per_veh_min,
+        "avg_total_min": (net_ + buf + que) * per_veh_min,
+        "avg_charging_min": chg * per_veh_min,
+        "total_time_spent_veh_h": (net_ + buf + que + chg) * ts_h,
+        "max_buffer_veh": float(np.max(traj["in_buffers"], initial=0.0)),
+        "max_queue_veh": float(np.max(traj["in_queues"], initial=0.0)),
+        "max_density_veh_km": float(np.max(traj["density"], initial=0.0)),
+        "conservation_max_rel_error": float(np.max(traj["conservation_rel_error"], initial=0.0)),
+        "solves": int(solved.sum()),
+        "solver_failures": int((solved & np.isin(source, FAILED_SOURCES)).sum()),
+        "solve_time_median_s": _median(times),
+        "solve_time_max_s": float(times.max()) if times.size else 0.0,
+        "solve_time_total_s": float(times.sum()),
+    }
+
+
+def conservation_from_trajectory(traj: dict) -> float:
+    """Largest relative gap, over the steps, between vehicles requested and
+    (present + exited), from the saved totals (an independent check)."""
+    req = np.cumsum(traj["demand"])
+    present = traj["in_network"] + traj["in_buffers"] + traj["in_queues"] + traj["on_chargers"]
+    gap = np.abs(req - present - np.cumsum(traj["exited"]))
+    return float(np.max(gap / np.maximum(1.0, req), initial=0.0))
+
+
+def row_from_trajectory(traj: dict) -> dict:
+    """A full table row (keys, model and solver-time columns) from a trajectory file."""
+    row = {k: traj[k] for k in ("scenario", "strategy", "mode", "horizon", "control_period", "solver")}
+    row.update(metrics_from_trajectory(traj))
+    row["build_time_s"] = float(traj.get("build_time_s", float("nan")))
+    row["wall_time_s"] = float(traj.get("wall_time_s", float("nan")))
+    row["error"] = ""
+    return row
+
+
+# -- the table ----------------------------------------------------------------------
+
+
+def _cell(v):
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (float, np.floating)):
+        return "" if math.isnan(v) else repr(float(v))
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return "" if v is None else str(v)
+
+
+def _json_value(v):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (float, np.floating)):
+        return None if math.isnan(v) else float(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    return v
+
+
+def write_metrics(out: Path, rows: list[dict]) -> None:
+    out = Path(out)
+    with open(out / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        for r in rows:
+            w.writerow([_cell(r.get(c)) for c in COLUMNS])
+    (out / "metrics.json").write_text(
+        json.dumps([{c: _json_value(r.get(c)) for c in COLUMNS} for r in rows], indent=2) + "\n"
+    )
+    (out / "metrics.md").write_text(markdown_table(rows) + "\n")
+
+
+def parse_cell(column: str, text: str):
+    if column in _STR_COLUMNS:
+        return text
+    if text == "":
+        return None if column in _INT_COLUMNS or column in _BOOL_COLUMNS else float("nan")
+    if column in _BOOL_COLUMNS:
+        return text == "true"
+    if column in _INT_COLUMNS:
+        return int(text)
+    return float(text)
+
+
+def read_metrics_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return [{c: parse_cell(c, v) for c, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _fmt(v, nd=1):
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{v:.{nd}f}"
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The headline numbers, rounded, as a Markdown table (for a README)."""
+    head = (
+        "| scenario | strategy | served / requested [veh] | travel [min] | waiting [min] | total [min] "
+        "| charging [min] | TTS [veh·h] | max buffer [veh] | max queue [veh] | solve median / max [s] "
+        "| failed solves |"
+    )
+    lines = [head, "|" + "|".join(["---"] * 12) + "|"]
+    for r in rows:
+        if r.get("error"):
+            lines.append(f"| {r['scenario']} | {r['strategy']} | failed: {r['error'].splitlines()[0][:60]} |" + " – |" * 9)
+            continue
+        served = f"{_fmt(r['vehicles_exited'], 0)} / {_fmt(r['vehicles_requested'], 0)}"
+        if not r.get("all_exited"):
+            served += " (run cut)"
+        lines.append(
+            f"| {r['scenario']} | {r['strategy']} | {served} | {_fmt(r['avg_travel_min'], 2)} "
+            f"| {_fmt(r['avg_waiting_min'], 2)} | **{_fmt(r['avg_total_min'], 2)}** | {_fmt(r['avg_charging_min'], 2)} "
+            f"| {_fmt(r['total_time_spent_veh_h'], 1)} | {_fmt(r['max_buffer_veh'], 1)} | {_fmt(r['max_queue_veh'], 1)} "
+            f"| {_fmt(r['solve_time_median_s'], 3)} / {_fmt(r['solve_time_max_s'], 3)} "
+            f"| {r['solver_failures']} / {r['solves']} |"
+        )
+    return "\n".join(lines)
+
+
+# -- provenance ---------------------------------------------------------------------
+
+PACKAGES = (
+    "mfd_coordinator",
+    "mfd_sim",
+    "mfd_msgs_py",
+    "numpy",
+    "scipy",
+    "cvxpy",
+    "highspy",
+    "clarabel",
+    "matplotlib",
+    "tqdm",
+    "pydantic",
+    "PyYAML",
+)
+
+
+def package_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_revision(where: Path | None = None) -> dict:
+    """`git rev-parse HEAD` of the source tree (None outside a git checkout)."""
+    where = Path(where or Path(__file__).resolve().parent)
+
+    def git(*args):
+        try:
+            p = subprocess.run(["git", "-C", str(where), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return p.stdout.strip() if p.returncode == 0 else None
+
+    rev = git("rev-parse", "HEAD")
+    if rev is None:
+        return {"revision": None, "dirty": None}
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"revision": rev, "dirty": bool(status) if status is not None else None}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def machine_info() -> dict:
+    return {
+        "platform": platform.platform(),
+        "cpu": _cpu_model(),
+        "usable_cpus": usable_cpus(),
+        "hostname_hash": hashlib.sha256(platform.node().encode()).hexdigest()[:12],
+    }
+
+
+def sha256_text(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def write_json(path: Path, data) -> None:
+    Path(path).write_text(json.dumps(data, indent=2, default=_json_value) + "\n")
+
+
+def command_line(argv: list[str] | None) -> str:
+    import shlex
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    return " ".join(shlex.quote(a) for a in ["mfd-experiment", *args])

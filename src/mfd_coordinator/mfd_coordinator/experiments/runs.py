@@ -1,0 +1,378 @@
+"""One experiment run (scenario x strategy on the plant) and many of them in parallel.
+
+`execute_run` runs one `RunSpec` in closed loop (rolling horizon, "mpc") or
+open loop and returns its table row and per-step trajectory.  `run_all` runs
+a list of specs, in worker processes when `jobs > 1`, and keeps the progress
+bars (tqdm, in the main process: one overall, one per running run with the
+solver time per step in the postfix); workers only send progress messages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import random
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from mfd_sim.network import Network
+
+from ..coordinator import run_closed_loop, run_open_loop
+from ..solvers import SolverSettings
+from .outputs import FAILED_SOURCES, run_key
+
+MODES = ("mpc", "open-loop")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    scenario: str
+    strategy: str
+    mode: str = "mpc"
+    horizon: int | None = 60  # None in open loop: the whole run
+    control_period: int = 1
+    solver: str = "highs"
+    time_limit_s: float | None = None  # per solve; None: the solver's default
+    max_steps: int | None = None  # cap on plant steps (None: the config's max_run_min)
+    seed: int = 0
+
+    @property
+    def key(self) -> str:
+        return run_key(self.scenario, self.strategy)
+
+    @property
+    def label(self) -> str:
+        return f"{self.scenario}/{self.strategy}"
+
+
+@dataclass
+class RunOutput:
+    spec: RunSpec
+    row: dict
+    trajectory: dict | None = None
+    error: str = ""
+    traceback: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def seed_everything(seed: int) -> None:
+    """The model and solvers are deterministic; this seeds anything that is not."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def step_limit(net: Network, spec: RunSpec) -> int:
+    return min(net.max_steps, spec.max_steps) if spec.max_steps else net.max_steps
+
+
+def _solver_settings(spec: RunSpec) -> SolverSettings:
+    kw = {"route": spec.solver}
+    if spec.time_limit_s is not None:
+        kw["time_limit_s"] = spec.time_limit_s
+    return SolverSettings(**kw)
+
+
+def _step_arrays(mode: str, statuses: list, steps: int, horizon: int) -> dict:
+    """Per-step solver columns aligned with the plant records."""
+    solved = np.zeros(steps, dtype=bool)
+    times = np.zeros(steps)
+    source = np.full(steps, "plan", dtype=object)
+    status = np.full(steps, "", dtype=object)
+    if mode == "mpc":
+        for i, st in enumerate(statuses[:steps]):
+            source[i] = st.source
+            status[i] = st.solver_status
+            if st.source != "plan":
+                solved[i] = True
+                times[i] = st.solve_time_s + st.setup_time_s
+    elif steps:
+        st = statuses[0]  # the one solve, made before step 0
+        solved[0], times[0], source[0], status[0] = True, st.solve_time_s + st.setup_time_s, st.source, st.solver_status
+        source[min(horizon, steps):] = "after-plan"  # past the planned horizon: the plant's default command
+        if st.source == "default":  # the solve failed: the default command throughout
+            source[1:] = "default"
+    return {"solved": solved, "solve_time_s": times, "source": source.astype(str), "solver_status": status.astype(str)}
+
+
+def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
+    """Run one spec to the end on the plant; `report(event, **data)` gets progress."""
+    report = report or (lambda *a, **k: None)
+    seed_everything(spec.seed)
+    if spec.mode not in MODES:
+        raise ValueError(f"mode: {spec.mode!r} (one of {', '.join(MODES)})")
+    scenario = net.scenario(spec.scenario)
+    solver = _solver_settings(spec)
+    limit = step_limit(net, spec)
+    report("start", total=limit)
+
+    def on_step(rec, st):
+        solved = st is not None and st.source != "plan"
+        report(
+            "step",
+            step=rec.step,
+            solved=solved,
+            solve_time_s=(st.solve_time_s + st.setup_time_s) if solved else None,
+            source=st.source if st is not None else "plan",
+        )
+
+    t0 = time.perf_counter()
+    if spec.mode == "mpc":
+        horizon = int(spec.horizon or 60)
+        res = run_closed_loop(
+            net, scenario, spec.strategy, horizon, spec.control_period, solver, max_steps=limit, on_step=on_step
+        )
+    else:
+        run_net = net
+        if limit < net.max_steps:  # open loop runs to max_run_min: shorten the run instead
+            run_net = dataclasses.replace(net, max_run_min=limit * net.sampling_time_s / 60.0)
+        horizon = int(spec.horizon or run_net.max_steps)
+        report("solving", horizon=horizon)
+        res = run_open_loop(run_net, scenario, spec.strategy, horizon, solver, on_step=on_step)
+    wall = time.perf_counter() - t0
+
+    m = res.metrics.as_dict()
+    steps = len(res.records)
+    cols = _step_arrays(spec.mode, res.statuses, steps, horizon)
+    times = np.asarray(res.solve_times, dtype=float)
+    state = res.final_state
+    demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min
+    row = {
+        "scenario": spec.scenario,
+        "strategy": spec.strategy,
+        "mode": spec.mode,
+        "horizon": horizon,
+        "control_period": spec.control_period if spec.mode == "mpc" else horizon,
+        "solver": spec.solver,
+        **m,
+        "all_exited": bool(demand_over and state.vehicles_present() <= 1e-6 * max(1.0, state.requested)),
+        "vehicles_remaining": float(state.vehicles_present()),
+        "solves": int(len(times)),
+        "solver_failures": int(sum(1 for s in res.statuses if s.source in FAILED_SOURCES)),
+        "solve_time_median_s": float(np.median(times)) if times.size else 0.0,
+        "solve_time_max_s": float(times.max()) if times.size else 0.0,
+        "solve_time_total_s": float(times.sum()),
+        "build_time_s": float(res.build_time_s),
+        "wall_time_s": wall,
+        "error": "",
+    }
+    recs = res.records
+    traj = {
+        "step": np.array([r.step for r in recs], dtype=int),
+        "time_min": (np.array([r.step for r in recs], dtype=float) + 1.0) * net.sampling_time_s / 60.0,
+        "density": np.array([r.density for r in recs]).reshape(steps, net.n_regions),
+        "queue": np.array([r.queue for r in recs]).reshape(steps, net.n_regions),
+        "charging": np.array([r.charging for r in recs]).reshape(steps, net.n_regions),
+        **{
+            k: np.array([getattr(r, k) for r in recs], dtype=float)
+            for k in (
+                "in_network",
+                "in_buffers",
+                "in_queues",
+                "on_chargers",
+                "demand",
+                "admitted",
+                "exited",
+                "conservation_rel_error",
+            )
+        },
+        **cols,
+        # run metadata (0-d arrays)
+        "scenario": spec.scenario,
+        "strategy": spec.strategy,
+        "mode": spec.mode,
+        "horizon": horizon,
+        "control_period": row["control_period"],
+        "solver": spec.solver,
+        "seed": spec.seed,
+        "sampling_time_s": float(net.sampling_time_s),
+        "demand_end_min": float(scenario.end_min),
+        "region_ids": np.array([str(r) for r in net.region_ids]),
+        "build_time_s": float(res.build_time_s),
+        "wall_time_s": wall,
+    }
+    report("done")
+    return RunOutput(spec, row, traj)
+
+
+def failed_output(spec: RunSpec, err: BaseException, tb: str = "") -> RunOutput:
+    row = {
+        "scenario": spec.scenario,
+        "strategy": spec.strategy,
+        "mode": spec.mode,
+        "horizon": spec.horizon,
+        "control_period": spec.control_period,
+        "solver": spec.solver,
+        "error": f"{type(err).__name__}: {err}",
+    }
+    return RunOutput(spec, row, None, row["error"], tb)
+
+
+def safe_execute(net: Network, spec: RunSpec, report=None) -> RunOutput:
+    try:
+        return execute_run(net, spec, report)
+    except Exception as err:  # noqa: BLE001 -- one failed run must not stop the others
+        return failed_output(spec, err, traceback.format_exc())
+
+
+# -- progress -----------------------------------------------------------------------
+
+
+class ProgressBoard:
+    """tqdm bars: one overall (runs), one per running run (steps, solver time)."""
+
+    def __init__(self, specs: list[RunSpec], disable: bool = False):
+        self.disable = disable
+        self.overall = tqdm(total=len(specs), desc="runs", unit="run", position=0, disable=disable, dynamic_ncols=True)
+        self.bars: dict[str, tqdm] = {}
+        self.solve_times: dict[str, list] = {}
+        self.finished: set[str] = set()
+        self._free = []  # bar positions to reuse
+        self._next = 1
+        self.steps = 0
+
+    def _position(self) -> int:
+        if self._free:
+            return self._free.pop(0)
+        self._next += 1
+        return self._next - 1
+
+    def handle(self, key: str, label: str, event: str, data: dict) -> None:
+        if key in self.finished:
+            return  # a late message from a run already reported done
+        if event == "start":
+            pos = self._position()
+            self.bars[key] = tqdm(
+                total=data["total"], desc=label, unit="step", position=pos, leave=False,
+                disable=self.disable, dynamic_ncols=True,
+            )
+            self.bars[key].pos_ = pos
+            self.solve_times[key] = []
+        elif event == "done" and key in self.bars:
+            self._release(key)
+        elif event == "solving" and key in self.bars:
+            self.bars[key].set_postfix_str(f"open loop: solving H={data['horizon']}", refresh=True)
+        elif event == "step" and key in self.bars:
+            bar, times = self.bars[key], self.solve_times[key]
+            self.steps += 1
+            if data.get("solved"):
+                times.append(data["solve_time_s"])
+            if times:
+                bar.set_postfix_str(
+                    f"solve {times[-1]:.3f}s (median {float(np.median(times)):.3f}s, max {max(times):.3f}s)"
+                    + ("" if data.get("source") in ("solve", "plan") else f" [{data.get('source')}]"),
+                    refresh=False,
+                )
+            bar.update(1)
+
+    def _release(self, key: str) -> None:
+        bar = self.bars.pop(key, None)
+        if bar is not None:
+            self._free.append(bar.pos_)
+            self._free.sort()
+            bar.close()
+
+    def finish(self, out: RunOutput) -> None:
+        key = out.spec.key
+        self.finished.add(key)
+        self._release(key)
+        if out.error:
+            msg = f"{out.spec.label}: FAILED: {out.error}"
+        else:
+            r = out.row
+            msg = (
+                f"{out.spec.label}: {r['steps']} steps, avg total {r['avg_total_min']:.2f} min "
+                f"(travel {r['avg_travel_min']:.2f}, waiting {r['avg_waiting_min']:.2f}), "
+                f"solve median {r['solve_time_median_s']:.3f}s max {r['solve_time_max_s']:.3f}s, "
+                f"wall {r['wall_time_s']:.1f}s"
+            )
+        if not self.disable:
+            tqdm.write(msg)
+        self.overall.set_postfix_str(f"{self.steps} steps", refresh=False)
+        self.overall.update(1)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.overall.close()
+
+
+# -- workers ------------------------------------------------------------------------
+
+_QUEUE = None
+
+
+def _init_worker(q, limit_threads: bool) -> None:
+    global _QUEUE
+    _QUEUE = q
+    if limit_threads:
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+
+
+def _worker(net: Network, spec: RunSpec) -> RunOutput:
+    def report(event, **data):
+        try:
+            _QUEUE.put_nowait((spec.key, spec.label, event, data))
+        except Exception:  # noqa: BLE001 -- progress is best effort
+            pass
+
+    return safe_execute(net, spec, report)
+
+
+def run_all(net: Network, specs: list[RunSpec], jobs: int = 1, progress: bool = True, on_done=None) -> list[RunOutput]:
+    """Run every spec (in `jobs` processes); returns outputs in the order of `specs`.
+
+    `on_done(output)` is called in the main process as each run finishes (to
+    save its trajectory at once).
+    """
+    board = ProgressBoard(specs, disable=not progress)
+    outputs: dict[str, RunOutput] = {}
+
+    def done(out: RunOutput):
+        board.finish(out)
+        outputs[out.spec.key] = out
+        if on_done is not None:
+            on_done(out)
+
+    try:
+        if jobs <= 1 or len(specs) <= 1:
+            for spec in specs:
+                report = lambda ev, _s=spec, **d: board.handle(_s.key, _s.label, ev, d)  # noqa: E731
+                done(safe_execute(net, spec, report))
+        else:
+            ctx = mp.get_context("spawn")  # no fork of a process with solver threads
+            q = ctx.Queue()
+            with ProcessPoolExecutor(
+                max_workers=min(jobs, len(specs)), mp_context=ctx, initializer=_init_worker, initargs=(q, True)
+            ) as ex:
+                futures = {ex.submit(_worker, net, spec): spec for spec in specs}
+                pending = set(futures)
+
+                def drain():
+                    while True:
+                        try:
+                            key, label, ev, data = q.get_nowait()
+                        except queue_mod.Empty:
+                            return
+                        board.handle(key, label, ev, data)
+
+                while pending:
+                    finished, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+                    drain()
+                    for f in finished:
+                        spec = futures[f]
+                        try:
+                            out = f.result()
+                        except Exception as err:  # noqa: BLE001 -- e.g. a worker that died
+                            out = failed_output(spec, err, traceback.format_exc())
+                        done(out)
+    finally:
+        board.close()
+    return [outputs[s.key] for s in specs]
