@@ -14,7 +14,7 @@ setup(
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob(package_name + "/config/*.yaml")),
     ],
-    install_requires=["setuptools", "numpy", "pyyaml", "pydantic"],
+    install_requires=["setuptools", "numpy", "pyyaml", "pydantic", "mfd_msgs_py"],
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
     maintainer_email="maintainers@mfd-coordinator.org",
@@ -23,6 +23,8 @@ setup(
     entry_points={
         "console_scripts": [
             "mfd-plant = mfd_sim.cli:main",
+            "simulator = mfd_sim.simulator_node:main",
+            "mfd-simulator = mfd_sim.simulator_node:main",
         ],
     },
 )

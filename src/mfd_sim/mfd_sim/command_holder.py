@@ -1,0 +1,59 @@
+"""Which command the plant applies at a step: the latest valid one, held until it expires.
+
+The simulator receives commands asynchronously; each covers the inclusive
+window valid_from_step..valid_until_step.  At step k the plant applies the
+command with the latest valid_from_step <= k whose window still covers k,
+else the plant's default command (MODEL.md section 6).  A command is checked
+against the network (`validate_command`) when it arrives, so a bad one is
+refused with a reason and never reaches `Plant.step`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from mfd_msgs_py import CommandMsg, Dims, decode_command
+
+from .command import PlantCommand, validate_command
+from .messages import command_from_msg
+from .network import Network
+
+KEEP = 16  # commands kept; more than any sensible look-ahead of a coordinator
+
+
+@dataclass
+class HeldCommand:
+    msg: CommandMsg
+    command: PlantCommand
+
+
+class CommandHolder:
+    def __init__(self, net: Network, dims: Dims):
+        self.net = net
+        self.dims = dims
+        self._held: list[HeldCommand] = []
+
+    def offer(self, text: str) -> CommandMsg:
+        """Decode and check a command; keep it.  Raises ValueError (MessageError) with the reason."""
+        msg = decode_command(text, self.dims)
+        cmd = command_from_msg(msg)
+        validate_command(self.net, cmd)
+        # a newer command for the same start replaces the older one
+        self._held = [h for h in self._held if h.msg.valid_from_step != msg.valid_from_step]
+        self._held.append(HeldCommand(msg, cmd))
+        self._held.sort(key=lambda h: h.msg.valid_from_step)
+        del self._held[:-KEEP]
+        return msg
+
+    def fresh_for(self, step: int) -> bool:
+        """A command computed for exactly this step has arrived (what lock-step waits for)."""
+        return any(h.msg.valid_from_step == step for h in self._held)
+
+    def command_for(self, step: int) -> HeldCommand | None:
+        """The command to apply at `step`, or None for the plant's default."""
+        live = [h for h in self._held if h.msg.valid_from_step <= step <= h.msg.valid_until_step]
+        return live[-1] if live else None
+
+    def forget_before(self, step: int) -> None:
+        """Drop commands that expired before `step` (they can never apply again)."""
+        self._held = [h for h in self._held if h.msg.valid_until_step >= step]

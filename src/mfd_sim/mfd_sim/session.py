@@ -1,0 +1,112 @@
+"""One simulation run as the simulator node drives it, without ROS.
+
+The node only moves texts between topics and this object: it asks for the
+state and forecast texts of the current step, offers incoming command texts,
+and calls `advance` when it is time to step (lock-step or timer).  Keeping the
+run here makes it testable without DDS and keeps the node a thin wrapper.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from mfd_msgs_py import encode_metrics
+
+from .command_holder import CommandHolder
+from .metrics import RunMetrics, summarise
+from .messages import dims_of, forecast_text, state_text
+from .model import demand_series
+from .network import Network, Scenario
+from .plant import InvariantViolation, Plant, StepRecord
+from .runner import run_is_over
+
+
+@dataclass
+class StepOutcome:
+    record: StepRecord
+    source: str  # "fresh" (computed for this step), "held" (an earlier one, still valid), "default"
+    note: str = ""  # why a command was not used, when it was not
+
+
+class SimSession:
+    def __init__(
+        self,
+        net: Network,
+        scenario: Scenario,
+        max_steps: int = 0,
+        forecast_steps: int = 60,
+        forecast_noise: float = 0.0,
+        seed: int = 0,
+    ):
+        if forecast_steps < 1:
+            raise ValueError(f"forecast_steps: need at least 1, got {forecast_steps}")
+        if not forecast_noise >= 0:
+            raise ValueError(f"forecast_noise: must be >= 0, got {forecast_noise}")
+        self.net = net
+        self.scenario = scenario
+        self.dims = dims_of(net)
+        self.plant = Plant(net, scenario)
+        self.limit = net.max_steps if max_steps <= 0 else min(max_steps, net.max_steps)
+        self.forecast_steps = forecast_steps
+        self.forecast_noise = forecast_noise
+        # the plant is deterministic; the seed only drives the forecast error
+        self._rng = np.random.default_rng(seed)
+        self.commands = CommandHolder(net, self.dims)
+        self.records: list[StepRecord] = []
+        self.sources: Counter = Counter()
+
+    @property
+    def step(self) -> int:
+        return self.plant.state.step
+
+    @property
+    def done(self) -> bool:
+        """Same stopping rule as the ROS-free loops (`run_plant`, `run_closed_loop`)."""
+        return self.step >= self.limit or run_is_over(self.net, self.scenario, self.plant.state)
+
+    def state_text(self) -> str:
+        return state_text(self.net, self.plant.state, self.dims)
+
+    def forecast_text(self) -> str:
+        demand = demand_series(self.net, self.scenario, self.step, self.forecast_steps)
+        if self.forecast_noise > 0:
+            # multiplicative forecast error, clipped at zero: the plant still gets the true demand
+            noise = 1.0 + self.forecast_noise * self._rng.standard_normal(demand.shape)
+            demand = demand * np.maximum(noise, 0.0)
+        return forecast_text(self.step, demand, self.dims)
+
+    def offer_command(self, text: str):
+        """Keep a command text for later steps; raises ValueError naming the problem."""
+        return self.commands.offer(text)
+
+    def has_fresh_command(self) -> bool:
+        return self.commands.fresh_for(self.step)
+
+    def advance(self) -> StepOutcome:
+        """Step the plant once under the command that applies now."""
+        k = self.step
+        held = self.commands.command_for(k)
+        source = "default" if held is None else ("fresh" if held.msg.valid_from_step == k else "held")
+        note = ""
+        try:
+            rec = self.plant.step(held.command if held is not None else None)
+        except (ValueError, InvariantViolation) as err:
+            if held is None:
+                raise  # the default command itself failed: a plant bug, not a message problem
+            # checked on arrival, so this is a command the physics could not take: fall back
+            note = f"command valid from step {held.msg.valid_from_step} failed ({err}); default applied"
+            source = "default"
+            rec = self.plant.step(None)
+        self.commands.forget_before(k + 1)
+        self.records.append(rec)
+        self.sources[source] += 1
+        return StepOutcome(rec, source, note)
+
+    def metrics_text(self, rec: StepRecord) -> str:
+        return encode_metrics(rec, self.dims)
+
+    def summary(self) -> RunMetrics:
+        return summarise(self.net, self.records)

@@ -1,0 +1,205 @@
+"""`simulator`: the plant as a ROS 2 node (a thin wrapper around `SimSession`).
+
+Each step k it publishes the forecast and the state at the start of k, then
+steps the plant, either
+
+* ``lockstep``: as soon as a command computed for step k (valid_from_step = k)
+  has arrived, or when ``lockstep_timeout_s`` has passed (then with the held
+  command or the default, and a warning).  The plant therefore sees exactly
+  the commands a ROS-free closed loop would give it, whatever the solve times;
+* ``timer``: every T_s / real_time_factor seconds of wall time, with whatever
+  command is valid then (the coordinator runs beside it, as in the field).
+
+After the step it publishes the step's metrics.  At the end of the run it
+publishes the final state, writes the results file and, with
+``exit_on_done``, ends the process.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
+from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
+
+from .network import load_network
+from .session import SimSession
+
+PROG = "simulator"
+DESCRIPTION = (
+    "Regional MFD plant with EV charging as a ROS 2 node: publishes /mfd/state, /mfd/forecast and "
+    "/mfd/metrics each step and applies the commands it receives on /mfd/command."
+)
+PARAMS = (
+    Param("network_config", "", "network YAML file; empty: the packaged 16-region Manhattan grid"),
+    Param("scenario", "", "demand scenario of the network file; empty: its default_scenario"),
+    Param("seed", 0, "seed of the forecast error (forecast_noise); the plant itself is deterministic"),
+    Param("mode", "lockstep", "lockstep: step when the command for the step arrived (or timeout); "
+          "timer: step every T_s / real_time_factor of wall time", ("lockstep", "timer")),
+    Param("real_time_factor", 60.0, "timer mode: simulated seconds per wall-clock second"),
+    Param("lockstep_timeout_s", 60.0, "lockstep mode: wall seconds to wait for a step's command before "
+          "stepping with the held or default command"),
+    Param("max_steps", 0, "stop after this many steps; 0: until every vehicle has exited (max_run_min)"),
+    Param("forecast_steps", 60, "length of the published demand forecast; keep it >= the coordinator's horizon"),
+    Param("forecast_noise", 0.0, "relative standard deviation of the forecast error; 0: exact forecast"),
+    Param("min_state_subscribers", 1, "before step 0, wait until this many subscribers (coordinator, "
+          "recorder) match /mfd/state; 0: start at once"),
+    Param("min_metrics_subscribers", 0, "before step 0, wait until this many subscribers match /mfd/metrics"),
+    Param("startup_timeout_s", 30.0, "longest wait for those subscribers; then start anyway, with a warning"),
+    Param("exit_on_done", True, "end the process when the run is over"),
+    Param("results_path", "", "write the run's metrics and step counts as JSON here; empty: do not"),
+    Param("log_every", 10, "log progress every this many steps; 0: never"),
+)
+
+POLL_S = 0.02  # lock-step poll period: the timeout and start-up checks only
+
+
+class SimulatorNode(Node):
+    def __init__(self, context=None, **params):
+        super().__init__("simulator", context=context, parameter_overrides=overrides(PARAMS, params))
+        self.p = p = declare_params(self, PARAMS)
+        for name in ("real_time_factor", "lockstep_timeout_s", "startup_timeout_s"):
+            if not getattr(p, name) > 0:
+                raise ValueError(f"parameter {name!r}: must be positive, got {getattr(p, name)!r}")
+        net = load_network(p.network_config or None)
+        self.session = SimSession(
+            net, net.scenario(p.scenario or None), p.max_steps, p.forecast_steps, p.forecast_noise, p.seed
+        )
+        self.finished = False
+        self.exit_code = 0
+        self.timeouts = 0
+        self.rejected = 0
+        self._phase = "starting"  # -> "waiting" (for a step's command) -> "done"
+        self._started_at = time.monotonic()
+        self._deadline = 0.0
+        self._pub = {t: self.create_publisher(String, t, qos_profile(t)) for t in (STATE_TOPIC, FORECAST_TOPIC, METRICS_TOPIC)}
+        self.create_subscription(String, COMMAND_TOPIC, self._on_command, qos_profile(COMMAND_TOPIC))
+        self._poll = self.create_timer(POLL_S, self._on_poll)
+        self.get_logger().info(
+            f"network {net.name!r}, scenario {self.session.scenario.name!r}, mode {p.mode}, "
+            f"up to {self.session.limit} steps of {net.sampling_time_s:g} s"
+        )
+
+    # -- start-up -------------------------------------------------------------------
+    def _ready(self) -> bool:
+        return (
+            self._pub[STATE_TOPIC].get_subscription_count() >= self.p.min_state_subscribers
+            and self._pub[METRICS_TOPIC].get_subscription_count() >= self.p.min_metrics_subscribers
+        )
+
+    def _start(self) -> None:
+        if self.p.mode == "timer":
+            self.destroy_timer(self._poll)
+            period = self.session.net.sampling_time_s / self.p.real_time_factor
+            self._poll = self.create_timer(period, self._advance)
+        if self.session.done:  # a run of zero steps
+            self._finish()
+        else:
+            self._publish_inputs()
+
+    # -- callbacks ------------------------------------------------------------------
+    def _on_poll(self) -> None:
+        now = time.monotonic()
+        if self._phase == "starting":
+            waited = now - self._started_at
+            if self._ready() or waited > self.p.startup_timeout_s:
+                if not self._ready():
+                    self.get_logger().warning(f"starting without all subscribers after {waited:.1f} s")
+                self._phase = "waiting"
+                self._start()
+        elif self._phase == "waiting" and now > self._deadline:
+            self.timeouts += 1
+            self.get_logger().warning(
+                f"step {self.session.step}: no command after {self.p.lockstep_timeout_s:g} s, "
+                "stepping with the held or default command"
+            )
+            self._advance()
+
+    def _on_command(self, msg) -> None:
+        try:
+            cmd = self.session.offer_command(from_ros(msg))
+        except (TypeError, ValueError) as err:  # MessageError is a ValueError
+            self.rejected += 1
+            self.get_logger().warning(f"command rejected: {err}")
+            return
+        self.get_logger().debug(f"command for steps {cmd.valid_from_step}..{cmd.valid_until_step}: {cmd.status}")
+        if self.p.mode == "lockstep" and self._phase == "waiting" and self.session.has_fresh_command():
+            self._advance()
+
+    # -- stepping -------------------------------------------------------------------
+    def _publish_inputs(self) -> None:
+        # forecast first: the coordinator wants it when the state arrives
+        self._pub[FORECAST_TOPIC].publish(to_ros(self.session.forecast_text()))
+        self._pub[STATE_TOPIC].publish(to_ros(self.session.state_text()))
+        self._deadline = time.monotonic() + self.p.lockstep_timeout_s
+
+    def _advance(self) -> None:
+        if self._phase != "waiting":
+            return
+        s = self.session
+        try:
+            out = s.advance()
+        except Exception as err:  # the default command failed: a plant bug; stop, do not hang
+            self.get_logger().error(f"step {s.step}: plant failed: {err}")
+            self.exit_code = 1
+            self._finish()
+            return
+        if out.note:
+            self.get_logger().warning(f"step {out.record.step}: {out.note}")
+        self._pub[METRICS_TOPIC].publish(to_ros(s.metrics_text(out.record)))
+        k = out.record.step
+        if self.p.log_every > 0 and k % self.p.log_every == 0:
+            r = out.record
+            self.get_logger().info(
+                f"step {k}: {r.in_network:.1f} in network, {r.in_buffers:.1f} buffered, "
+                f"{r.in_queues:.1f} queued, {r.on_chargers:.1f} charging, command {out.source}"
+            )
+        if s.done:
+            self._finish()
+        else:
+            self._publish_inputs()
+
+    def _finish(self) -> None:
+        self._phase = "done"
+        self.destroy_timer(self._poll)
+        s = self.session
+        self._pub[STATE_TOPIC].publish(to_ros(s.state_text()))  # the end state, for recorders
+        results = self.results()
+        if self.p.results_path:
+            path = Path(self.p.results_path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(results, indent=2) + "\n")
+        m = results["metrics"]
+        self.get_logger().info(
+            f"run over after {s.step} steps: avg total {m['avg_total_min']:.3f} min "
+            f"(travel {m['avg_travel_min']:.3f}, waiting {m['avg_waiting_min']:.3f}), "
+            f"commands {dict(s.sources)}, {self.timeouts} timeouts, {self.rejected} rejected"
+        )
+        self.finished = self.p.exit_on_done
+
+    def results(self) -> dict:
+        s = self.session
+        return {
+            "network": s.net.name,
+            "scenario": s.scenario.name,
+            "mode": self.p.mode,
+            "steps": s.step,
+            "metrics": s.summary().as_dict(),
+            "command_sources": dict(s.sources),
+            "lockstep_timeouts": self.timeouts,
+            "rejected_commands": self.rejected,
+        }
+
+
+def main(argv=None) -> int:
+    return run_node(SimulatorNode, PROG, DESCRIPTION, PARAMS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
