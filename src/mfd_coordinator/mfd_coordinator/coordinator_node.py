@@ -1,0 +1,95 @@
+"""`coordinator`: the rolling-horizon coordinator as a ROS 2 node.
+
+Subscribes to /mfd/state and /mfd/forecast, publishes /mfd/command.  The
+callbacks only decode and validate (milliseconds); `CommandService` solves on
+its own thread, so the executor is never blocked by a solve and no state is
+dropped while one runs.  An invalid message is logged and ignored: the node
+never stops on input, and the last good plan is what it falls back on.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
+from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
+from mfd_sim.network import load_network
+
+from .command_service import CommandService
+from .coordinator import Coordinator
+from .solvers import ROUTES, SolverSettings
+
+PROG = "coordinator"
+DESCRIPTION = (
+    "Rolling-horizon LP coordinator as a ROS 2 node: reads /mfd/state and /mfd/forecast, "
+    "publishes admission, routing and charging commands on /mfd/command."
+)
+STRATEGIES = ("proposed", "wdm", "nc", "sp")
+PARAMS = (
+    Param("network_config", "", "network YAML file (the simulator's); empty: the packaged Manhattan grid"),
+    Param("strategy", "proposed", "control strategy (MODEL.md section 5)", STRATEGIES),
+    Param("horizon", 60, "prediction horizon H in steps"),
+    Param("control_period", 1, "re-solve every this many steps, executing the plan in between"),
+    Param("solver_route", "highs", "LP solver route", ROUTES),
+    Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept"),
+    Param("solver_threads", 1, "solver threads"),
+    Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)"),
+    Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step"),
+)
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class CoordinatorNode(Node):
+    def __init__(self, context=None, **params):
+        super().__init__("coordinator", context=context, parameter_overrides=overrides(PARAMS, params))
+        p = self.p = declare_params(self, PARAMS)
+        net = load_network(p.network_config or None)
+        solver = SolverSettings(route=p.solver_route, time_limit_s=p.time_limit_s, threads=p.solver_threads)
+
+        def make() -> Coordinator:
+            return Coordinator(net, p.strategy, p.horizon, p.control_period, solver)
+
+        self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC))
+        self.service = CommandService(
+            net, make, lambda text: self._pub.publish(to_ros(text)), self._log, p.hold_steps, p.forecast_wait_s
+        )
+        self.create_subscription(String, STATE_TOPIC, self._on_state, qos_profile(STATE_TOPIC))
+        self.create_subscription(String, FORECAST_TOPIC, self._on_forecast, qos_profile(FORECAST_TOPIC))
+        self.rejected = 0
+        self.service.start()
+        self.get_logger().info(
+            f"network {net.name!r}, strategy {p.strategy}, horizon {p.horizon}, control period "
+            f"{p.control_period}, solver {p.solver_route}; problem built in {self.service.coord.build_time_s:.2f} s"
+        )
+
+    def _log(self, level: str, text: str) -> None:
+        logger = self.get_logger()
+        getattr(logger, level if level in LOG_LEVELS else "info")(text)
+
+    def _take(self, kind: str, submit, msg) -> None:
+        try:
+            submit(from_ros(msg))
+        except (TypeError, ValueError) as err:  # MessageError is a ValueError
+            self.rejected += 1
+            self.get_logger().warning(f"{kind} rejected: {err}")
+
+    def _on_state(self, msg) -> None:
+        self._take("state", self.service.submit_state, msg)
+
+    def _on_forecast(self, msg) -> None:
+        self._take("forecast", self.service.submit_forecast, msg)
+
+    def close(self) -> None:
+        self.service.stop()
+
+
+def main(argv=None) -> int:
+    return run_node(CoordinatorNode, PROG, DESCRIPTION, PARAMS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
