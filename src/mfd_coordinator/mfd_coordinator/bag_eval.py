@@ -1,0 +1,195 @@
+"""Offline re-evaluation of a recorded run (no ROS): metrics again, or the coordinator again.
+
+* `recorded_metrics`: the run's metrics (`mfd_sim.metrics.summarise`) from the
+  recorded metrics messages, with each step's demand from the cumulative
+  ``requested`` counter of consecutive recorded states;
+* `rerun_coordinator`: a fresh `Coordinator` answers every recorded state, in
+  order, with the recorded forecast, and each new command is compared with
+  the recorded command for the same step.  With the recorded settings the
+  differences are zero: the coordinator is deterministic, and its warm start
+  sees the same sequence of problems as it did live.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mfd_msgs_py import (
+    COMMAND_TOPIC,
+    FORECAST_TOPIC,
+    METRICS_TOPIC,
+    STATE_TOPIC,
+    CommandMsg,
+    Dims,
+    MessageError,
+    MetricsMsg,
+    StateMsg,
+    decode_command,
+    decode_forecast,
+    decode_metrics,
+    decode_state,
+)
+from mfd_sim.messages import COMMAND_ARRAYS, command_from_msg, state_from_msg
+from mfd_sim.metrics import RunMetrics, summarise
+from mfd_sim.network import Network
+
+from .bag import Bag
+from .command_service import status_text
+from .coordinator import Coordinator
+from .solvers import SolverSettings
+
+_DECODERS = {
+    STATE_TOPIC: decode_state,
+    FORECAST_TOPIC: decode_forecast,
+    COMMAND_TOPIC: decode_command,
+    METRICS_TOPIC: decode_metrics,
+}
+
+
+@dataclass
+class RecordedRun:
+    """A bag's messages, decoded against a network; later messages of a step replace earlier ones."""
+
+    states: dict[int, StateMsg] = field(default_factory=dict)
+    forecasts: list = field(default_factory=list)  # ForecastMsg in recording order
+    commands: dict[int, CommandMsg] = field(default_factory=dict)  # by valid_from_step
+    metrics: dict[int, MetricsMsg] = field(default_factory=dict)
+    invalid: list[tuple[str, str]] = field(default_factory=list)  # (topic, reason)
+
+
+def decode_run(bag: Bag, dims: Dims) -> RecordedRun:
+    run = RecordedRun()
+    for m in bag.messages:
+        decoder = _DECODERS.get(m.topic)
+        if decoder is None:
+            continue
+        try:
+            msg = decoder(m.text, dims)
+        except (MessageError, ValueError) as err:
+            run.invalid.append((m.topic, str(err)))
+            continue
+        if m.topic == STATE_TOPIC:
+            run.states[msg.step] = msg
+        elif m.topic == FORECAST_TOPIC:
+            run.forecasts.append(msg)
+        elif m.topic == COMMAND_TOPIC:
+            run.commands[msg.valid_from_step] = msg
+        else:
+            run.metrics[msg.step] = msg
+    return run
+
+
+@dataclass
+class _RecordedStep:
+    """The fields of `StepRecord` that `summarise` reads, rebuilt from messages."""
+
+    demand: float
+    exited: float
+    in_network: float
+    in_buffers: float
+    in_queues: float
+    on_chargers: float
+    density: np.ndarray
+    conservation_rel_error: float
+
+
+def recorded_metrics(net: Network, run: RecordedRun) -> RunMetrics:
+    """Metrics of the recorded steps 0..N-1; needs the states of steps 0..N."""
+    steps = sorted(run.metrics)
+    if steps != list(range(len(steps))):
+        raise ValueError(f"metrics: recorded steps are not 0..{len(steps) - 1} without gaps")
+    missing = [k for k in range(len(steps) + 1) if k not in run.states]
+    if missing:
+        raise ValueError(f"state: step {missing[0]} not recorded (needed for the demand of the steps)")
+    records = []
+    for k in steps:
+        m = run.metrics[k]
+        demand = run.states[k + 1].requested - run.states[k].requested
+        records.append(
+            _RecordedStep(
+                demand, m.exited, m.in_network, m.in_buffers, m.in_queues, m.on_chargers, m.density,
+                m.conservation_rel_error,
+            )
+        )
+    return summarise(net, records)
+
+
+@dataclass
+class CommandComparison:
+    compared: int = 0
+    missing_recorded: list[int] = field(default_factory=list)  # states without a recorded command
+    no_forecast: list[int] = field(default_factory=list)
+    max_abs_diff: dict[str, float] = field(default_factory=lambda: dict.fromkeys(COMMAND_ARRAYS, 0.0))
+    differing_steps: list[int] = field(default_factory=list)  # any share differs by more than tol
+    status_mismatches: list[tuple[int, str, str]] = field(default_factory=list)  # (step, recorded, new)
+
+    @property
+    def max_diff(self) -> float:
+        return max(self.max_abs_diff.values(), default=0.0)
+
+    def as_dict(self) -> dict:
+        return {
+            "compared": self.compared,
+            "max_abs_diff": self.max_diff,
+            "max_abs_diff_by_field": self.max_abs_diff,
+            "differing_steps": self.differing_steps,
+            "status_mismatches": self.status_mismatches,
+            "missing_recorded": self.missing_recorded,
+            "no_forecast": self.no_forecast,
+        }
+
+
+def _forecast_for(run: RecordedRun, step: int):
+    """The newest recorded forecast covering `step`, from `step` on (as the node picks it)."""
+    covering = [f for f in run.forecasts if f.start_step <= step < f.start_step + f.demand.shape[0]]
+    if not covering:
+        return None
+    f = max(covering, key=lambda f: f.start_step)
+    return f.demand[step - f.start_step :]
+
+
+def rerun_coordinator(
+    net: Network,
+    run: RecordedRun,
+    strategy: str | None = None,
+    horizon: int | None = None,
+    control_period: int = 1,
+    solver: SolverSettings | None = None,
+    tol: float = 1e-9,
+) -> CommandComparison:
+    """Answer every recorded state with a fresh coordinator; compare with the recorded commands.
+
+    `strategy` and `horizon` default to those the recorded commands name.
+    States without a recorded command (the final state) are still answered,
+    to keep the warm start's sequence, but not compared.
+    """
+    first = next(iter(run.commands.values()), None)
+    strategy = strategy or (first.strategy if first is not None else "proposed")
+    horizon = horizon or (first.horizon if first is not None else 60)
+    coord = Coordinator(net, strategy, horizon, control_period, solver)
+    out = CommandComparison()
+    for k in sorted(run.states):
+        forecast = _forecast_for(run, k)
+        if forecast is None:
+            out.no_forecast.append(k)
+            continue
+        new = coord.command(state_from_msg(run.states[k]), forecast)
+        rec = run.commands.get(k)
+        if rec is None:
+            out.missing_recorded.append(k)
+            continue
+        out.compared += 1
+        old = command_from_msg(rec)
+        worst = 0.0
+        for name in COMMAND_ARRAYS:
+            d = float(np.max(np.abs(getattr(new, name) - getattr(old, name)), initial=0.0))
+            out.max_abs_diff[name] = max(out.max_abs_diff[name], d)
+            worst = max(worst, d)
+        if worst > tol:
+            out.differing_steps.append(k)
+        new_status = status_text(coord.last_status)
+        if new_status != rec.status:
+            out.status_mismatches.append((k, rec.status, new_status))
+    return out

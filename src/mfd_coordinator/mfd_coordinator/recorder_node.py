@@ -1,0 +1,74 @@
+"""`recorder`: writes the suite's topics into a rosbag2 bag (MCAP), as `ros2 bag record` would.
+
+Raw subscriptions hand over the CDR bytes as DDS delivered them; they are
+written unchanged, stamped with their reception time.  A topic's connection
+is added on its first message, with the QoS its publishers offer at that
+moment (a publisher necessarily exists then), falling back to the suite's QoS.
+The bag is finalised in `close()`, which `run_node` calls however the process
+ends (end of run, Ctrl-C, SIGTERM).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from rclpy.node import Node
+from rosbags.rosbag2 import WriterError
+from std_msgs.msg import String
+
+from mfd_msgs_py import TOPIC_QOS, qos_profile
+from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
+
+from .bag import BagWriter, qos_from_rclpy, qos_from_spec
+
+PROG = "recorder"
+DESCRIPTION = "Records the suite's topics (std_msgs/String JSON) into a rosbag2 bag with MCAP storage."
+PARAMS = (
+    Param("bag_path", "", "bag directory to create (must not exist); empty: ./mfd_bag_<date>_<time>"),
+    Param("topics", sorted(TOPIC_QOS), "topics to record"),
+)
+
+
+class RecorderNode(Node):
+    def __init__(self, context=None, **params):
+        super().__init__("recorder", context=context, parameter_overrides=overrides(PARAMS, params))
+        p = self.p = declare_params(self, PARAMS)
+        path = p.bag_path or time.strftime("mfd_bag_%Y%m%d_%H%M%S")
+        unknown = [t for t in p.topics if t not in TOPIC_QOS]
+        if unknown:
+            raise ValueError(f"parameter 'topics': {unknown[0]!r} is not a suite topic ({', '.join(sorted(TOPIC_QOS))})")
+        try:
+            self.bag = BagWriter(path)  # refuses an existing path, before anything subscribes
+        except WriterError as err:
+            raise ValueError(f"parameter 'bag_path': {err}") from None
+        for topic in p.topics:
+            self.create_subscription(
+                String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info), qos_profile(topic), raw=True
+            )
+        self.get_logger().info(f"recording {', '.join(p.topics)} into {Path(path).resolve()}")
+
+    def _on_message(self, topic: str, raw: bytes, info) -> None:
+        if self.bag is None:
+            return
+        if not self.bag.has_topic(topic):
+            offered = [qos_from_rclpy(i.qos_profile) for i in self.get_publishers_info_by_topic(topic)]
+            self.bag.add_topic(topic, offered or [qos_from_spec(TOPIC_QOS[topic])])
+        stamp = info.get("received_timestamp") if isinstance(info, dict) else None
+        self.bag.write(topic, stamp or self.get_clock().now().nanoseconds, raw)
+
+    def close(self) -> None:
+        if self.bag is not None:
+            counts = dict(self.bag.counts)
+            self.bag.close()
+            self.get_logger().info(f"bag {self.bag.path} closed: {counts}")
+            self.bag = None
+
+
+def main(argv=None) -> int:
+    return run_node(RecorderNode, PROG, DESCRIPTION, PARAMS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""`replay`: play a recorded bag back, or re-evaluate it offline.
+
+    replay play BAG [--rate R] [--topics T ...]      republish on the topics (ROS)
+    replay metrics BAG [--config NET]                recompute the run's metrics (no ROS)
+    replay coordinator BAG [--config NET] [...]      re-run the coordinator on every recorded
+                                                     state, report how the commands differ (no ROS)
+
+ROS arguments for `play` follow ``--ros-args`` as for any node.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from rosbags.rosbag2 import ReaderError
+
+from mfd_msgs_py import TOPIC_QOS
+from mfd_sim.messages import dims_of
+from mfd_sim.network import ConfigError, load_network
+
+from .bag import read_bag
+from .bag_eval import decode_run, recorded_metrics, rerun_coordinator
+from .solvers import ROUTES, SolverSettings
+
+PROG = "replay"
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description="Play back or re-evaluate a bag recorded by the MFD suite.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    play = sub.add_parser("play", help="republish the bag on its topics")
+    play.add_argument("bag")
+    play.add_argument("--rate", type=float, default=1.0, help="speed-up of the recorded timing; 0: as fast as possible")
+    play.add_argument("--topics", nargs="+", default=None, help=f"topics to play (default: all of {sorted(TOPIC_QOS)})")
+    play.add_argument("--wait-subscribers", type=int, default=0, metavar="N", help="first wait until N subscribers match every topic")
+    play.add_argument("--wait-timeout", type=float, default=10.0, metavar="S")
+    for name, text in (("metrics", "recompute the run's metrics"), ("coordinator", "re-run the coordinator, compare commands")):
+        p = sub.add_parser(name, help=text)
+        p.add_argument("bag")
+        p.add_argument("--config", help="network YAML the run used (default: packaged manhattan16.yaml)")
+        p.add_argument("--json", action="store_true", help="print JSON")
+        if name == "coordinator":
+            p.add_argument("--strategy", help="default: the recorded commands' strategy")
+            p.add_argument("--horizon", type=int, help="default: the recorded commands' horizon")
+            p.add_argument("--control-period", type=int, default=1)
+            p.add_argument("--solver-route", choices=ROUTES, default="highs")
+            p.add_argument("--time-limit", type=float, default=30.0, help="seconds per solve")
+            p.add_argument("--tol", type=float, default=1e-9, help="a share differing by more counts as a difference")
+    return ap
+
+
+def _load(args):
+    net = load_network(args.config)
+    return net, decode_run(read_bag(args.bag), dims_of(net))
+
+
+def metrics(args) -> int:
+    net, run = _load(args)
+    result = recorded_metrics(net, run).as_dict()
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for k, v in result.items():
+            print(f"{k:32s}{v:14.6g}")
+    return 0
+
+
+def coordinator(args) -> int:
+    net, run = _load(args)
+    solver = SolverSettings(route=args.solver_route, time_limit_s=args.time_limit)
+    cmp = rerun_coordinator(net, run, args.strategy, args.horizon, args.control_period, solver, args.tol)
+    result = cmp.as_dict()
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"compared {cmp.compared} steps: largest share difference {cmp.max_diff:.3g}")
+        for name, d in cmp.max_abs_diff.items():
+            print(f"  {name:16s}{d:12.3g}")
+        print(f"steps differing by more than {args.tol:g}: {len(cmp.differing_steps)} {cmp.differing_steps[:10]}")
+        if cmp.status_mismatches:
+            print(f"status differs at {len(cmp.status_mismatches)} steps, first: {cmp.status_mismatches[0]}")
+    return 0 if not cmp.differing_steps else 1
+
+
+def play(args, ros_argv: list[str]) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from .bag_player import BagPlayer
+
+    bag = read_bag(args.bag, set(args.topics) if args.topics else None)
+    rclpy.init(args=[PROG, *ros_argv])
+    node = rclpy.create_node("replay")
+    try:
+        player = BagPlayer(node, bag, rate=args.rate)
+        if args.wait_subscribers > 0 and not player.wait_for_subscribers(args.wait_subscribers, args.wait_timeout):
+            node.get_logger().warning(f"not every topic has {args.wait_subscribers} subscribers; playing anyway")
+        sent = player.play()
+        node.get_logger().info(f"played {sent} of {len(player.messages)} messages from {args.bag}")
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_argv = argv[argv.index("--ros-args") :] if "--ros-args" in argv else []
+    args = _parser().parse_args(argv[: len(argv) - len(ros_argv)])
+    try:
+        if args.command == "play":
+            return play(args, ros_argv)
+        return metrics(args) if args.command == "metrics" else coordinator(args)
+    except (ConfigError, ReaderError, ValueError, OSError) as err:
+        print(f"{PROG}: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
