@@ -42,6 +42,11 @@ class ProblemSettings:
     unfulfilled_weight: float | None = None  # default: the horizon length, in steps
     # wdm: a buffered vehicle costs this many times a vehicle in the network
     wdm_buffer_weight: float = 1000.0
+    # A transfer costs this many vehicle-steps: breaks the many exact ties between
+    # equally fast routes (degenerate LPs stall the simplex method) and rules out
+    # pointless back-and-forth moves. Small against the one vehicle-step that a
+    # step in the network costs.
+    transfer_cost: float = 1e-3
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -215,7 +220,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     in_system = cp.sum(n) + cp.sum(buf) + cp.sum(que) + cp.sum(chg)
     ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
     unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
-    objective = in_system
+    objective = in_system + settings.transfer_cost * cp.sum(x)
     if settings.strategy == "wdm":
         objective = objective + settings.wdm_buffer_weight * cp.sum(buf)
     if settings.fulfilment == "hard":
