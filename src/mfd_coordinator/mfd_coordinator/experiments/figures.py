@@ -2,7 +2,8 @@
 
 * ``times.png``: average travel / waiting / total time per vehicle, grouped
   bars per strategy, one panel per scenario, the total written above its bar
-  (the paper's Fig. ATS);
+  (the paper's Fig. ATS); a run cut short or with failed solves (k of n,
+  fallback commands) says so under its name;
 * ``density.png``: density heatmaps region x time, rows = strategies,
   columns = scenarios, one shared colour bar in veh/km (Fig. rho);
 * ``stations.png``: charging-station occupancy rate C/C_bar and queue per
@@ -82,7 +83,7 @@ def _missing(ax, text="not run"):
 def times_figure(path: Path, rows: list[dict], scenarios: list[str], strategies: list[str], net: Network | None = None):
     by = {(r["scenario"], r["strategy"]): r for r in rows}
     n = max(1, len(scenarios))
-    width_per = max(3.6, 1.05 * len(strategies) + 1.2)
+    width_per = max(3.6, 1.2 * len(strategies) + 1.2)
     fig, axes = plt.subplots(1, n, figsize=(width_per * n, 4.2), squeeze=False)
     w = 0.26
     for c, sc in enumerate(scenarios):
@@ -103,9 +104,14 @@ def times_figure(path: Path, rows: list[dict], scenarios: list[str], strategies:
         ticks = []
         for st in strategies:
             r = by.get((sc, st))
-            cut = r is not None and not r.get("error") and not r.get("all_exited", True)
-            ticks.append(_label(st) + ("\n(run cut)" if cut else ""))
-        ax.set_xticklabels(ticks)
+            ok = r is not None and not r.get("error")
+            notes = []
+            if ok and not r.get("all_exited", True):
+                notes.append("run cut")
+            if ok and r.get("solver_failures"):
+                notes.append(f"{r['solver_failures']}/{r['solves']} solves\nfailed")
+            ticks.append("\n".join([_label(st), *(f"({n})" for n in notes)]))
+        ax.set_xticklabels(ticks, fontsize=10 if all("\n" not in t for t in ticks) else 9)
         ax.set_xlim(-0.6, len(strategies) - 0.4)
         ax.set_ylim(0, top * 1.15 if top > 0 else 1.0)
         ax.set_title(_scenario_title(net, sc))
@@ -144,7 +150,7 @@ def density_figure(path: Path, runs: dict, scenarios: list[str], strategies: lis
     R = net.n_regions
     t_end = _duration(runs)
     present = [t for t in runs.values() if t is not None and t["density"].size]
-    vmax = max([float(t["density"].max()) for t in present] + [float(net.rho_c.max())])
+    vmax = max([float(t["density"].max()) for t in present] + [1.2 * float(net.rho_c.max())])
     vmax = float(np.ceil(vmax / 5.0) * 5.0)
     nr, nc = max(1, len(strategies)), max(1, len(scenarios))
     fig, axes = plt.subplots(nr, nc, figsize=(3.9 * nc + 1.4, 0.16 * R * nr + 1.1 * nr + 0.9),
@@ -167,7 +173,7 @@ def density_figure(path: Path, runs: dict, scenarios: list[str], strategies: lis
             if i == nr - 1:
                 ax.set_xlabel("time [min]")
     if im is not None:
-        cb = fig.colorbar(im, ax=axes, shrink=min(1.0, 0.35 + 0.2 * nr), aspect=25)
+        cb = fig.colorbar(im, ax=axes, shrink=min(0.9, 0.35 + 0.2 * nr), aspect=12 + 8 * nr, fraction=0.03)
         rc = float(net.rho_c.max())
         cb.ax.axhline(rc, color="white", linewidth=2)
         cb.set_label(f"density ρ [veh/km]   (white line: critical density $\\rho_c$ = {rc:g})")
@@ -222,9 +228,10 @@ def stations_figure(path: Path, runs: dict, scenarios: list[str], strategies: li
             if i == len(rows) - 1:
                 ax.set_xlabel("time [min]")
     if ims[0] is not None:
-        fig.colorbar(ims[0], ax=axes[:, 0], aspect=25).set_label("occupancy rate C / C̄ [-]")
+        fig.colorbar(ims[0], ax=axes[:, 0], aspect=12 + 8 * len(rows), fraction=0.05).set_label(
+            "occupancy rate C / C̄ [-]")
     if ims[1] is not None:
-        fig.colorbar(ims[1], ax=axes[:, 1], aspect=25).set_label(f"queued EVs [veh]  (queue capacity Q̄ = {qmax:g})")
+        fig.colorbar(ims[1], ax=axes[:, 1], aspect=12 + 8 * len(rows), fraction=0.05).set_label(f"queued EVs [veh]  (queue capacity Q̄ = {qmax:g})")
     fig.suptitle(f"Charging stations, {_scenario_title(net, sc) if sc else 'no run'}{note}"
                  " (grey: run already over)")
     return _save(fig, path)
