@@ -1,3 +1,5 @@
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = "mfd_coordinator"
@@ -9,8 +11,9 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy", "matplotlib", "tqdm"],
+    install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy", "matplotlib", "tqdm", "rosbags"],
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
     maintainer_email="maintainers@mfd-coordinator.org",
@@ -20,6 +23,13 @@ setup(
         "console_scripts": [
             "mfd-experiment = mfd_coordinator.experiments.cli:main",
             "mfd-report = mfd_coordinator.experiments.cli:report_main",
+            "coordinator = mfd_coordinator.coordinator_node:main",
+            "mfd-coordinator = mfd_coordinator.coordinator_node:main",
+            "recorder = mfd_coordinator.recorder_node:main",
+            "mfd-recorder = mfd_coordinator.recorder_node:main",
+            "replay = mfd_coordinator.replay:main",
+            "mfd-replay = mfd_coordinator.replay:main",
+            "mfd-suite = mfd_coordinator.suite:main",
         ],
     },
 )

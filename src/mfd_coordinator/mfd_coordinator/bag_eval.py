@@ -193,3 +193,17 @@ def rerun_coordinator(
         if new_status != rec.status:
             out.status_mismatches.append((k, rec.status, new_status))
     return out
+
+
+def command_stats(run: RecordedRun) -> dict:
+    """How the recorded commands were made: status counts and solve times."""
+    times = np.array([c.solve_time_s for c in run.commands.values()])
+    statuses: dict[str, int] = {}
+    for c in run.commands.values():
+        statuses[c.status] = statuses.get(c.status, 0) + 1
+    return {
+        "commands": len(run.commands),
+        "statuses": statuses,
+        "solve_time_mean_s": float(times.mean()) if times.size else 0.0,
+        "solve_time_max_s": float(times.max()) if times.size else 0.0,
+    }

@@ -62,7 +62,11 @@ class RecorderNode(Node):
         if self.bag is not None:
             counts = dict(self.bag.counts)
             self.bag.close()
-            self.get_logger().info(f"bag {self.bag.path} closed: {counts}")
+            text = f"bag {self.bag.path} closed: {counts}"
+            if self.context.ok():
+                self.get_logger().info(text)
+            else:  # after SIGINT the context is gone, and with it the logger's /rosout publisher
+                print(f"[recorder] {text}", file=sys.stderr, flush=True)
             self.bag = None
 
 

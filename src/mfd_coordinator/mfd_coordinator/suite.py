@@ -1,0 +1,221 @@
+"""`mfd-suite`: simulator, coordinator and recorder as separate processes over DDS, then the results.
+
+The pip user's counterpart of the launch file.  Discovery stays on this
+machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless the caller set it);
+the simulator runs in lock-step and waits for the coordinator and the
+recorder to match before step 0, so the recorded run is the ROS-free closed
+loop's, step for step.  When the simulator ends (or on Ctrl-C / SIGTERM, or
+--timeout), the suite stops the coordinator and then the recorder, which
+finalises the bag, and prints the run's metrics, the metrics recomputed from
+the bag and how the commands were made.  Everything lands in --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import yaml
+
+from mfd_sim.messages import dims_of
+from mfd_sim.network import ConfigError, load_network
+
+from .bag import read_bag
+from .bag_eval import command_stats, decode_run, recorded_metrics
+from .processes import Child, wait_any
+
+PROG = "mfd-suite"
+DRAIN_S = 1.0  # after the simulator ends: the last messages reach the recorder
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].split(": ", 1)[1])
+    ap.add_argument("--params-file", help="ROS parameters YAML for all three nodes (e.g. config/suite.params.yaml)")
+    ap.add_argument("--config", help="network YAML (default: the packaged Manhattan grid)")
+    ap.add_argument("--scenario", help="demand scenario (default: the network's default)")
+    ap.add_argument("--strategy", choices=("proposed", "wdm", "nc", "sp"))
+    ap.add_argument("--horizon", type=int, help="prediction horizon in steps")
+    ap.add_argument("--steps", type=int, help="stop after this many steps (default: until the network is empty)")
+    ap.add_argument("--out", help="output directory (default: results/suite/<date>-<time>)")
+    ap.add_argument("--no-record", action="store_true", help="run without the recorder")
+    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the three processes")
+    ap.add_argument("--timeout", type=float, default=0.0, help="stop the run after this many seconds (0: none)")
+    ap.add_argument("--quiet", action="store_true", help="do not forward the nodes' output")
+    ap.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return ap
+
+
+def _file_param(path: str | None, node: str, name: str):
+    """A parameter's value in a ROS params file (node section, then /**), or None."""
+    if not path:
+        return None
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    for key in (node, f"/{node}", "/**"):
+        value = (data.get(key) or {}).get("ros__parameters", {}).get(name)
+        if value is not None:
+            return value
+    return None
+
+
+def _node_argv(module: str, params_file: str | None, params: dict) -> list[str]:
+    argv = [sys.executable, "-m", module, "--ros-args"]
+    if params_file:
+        argv += ["--params-file", str(Path(params_file).resolve())]
+    for k, v in params.items():
+        value = json.dumps(v) if isinstance(v, bool) else str(v)  # true/false for ROS
+        argv += ["-p", f"{k}:={value}"]
+    return argv
+
+
+def _env(domain_id: int | None) -> dict:
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["PYTHONUNBUFFERED"] = "1"  # lines reach the suite as they are logged
+    env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
+    return env
+
+
+def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
+    """Module and parameter overrides of each child; options given on the command line win."""
+    record = not args.no_record
+    sim = {
+        "results_path": str(out / "results.json"),
+        "exit_on_done": True,
+        "mode": "lockstep",
+        "min_state_subscribers": 2 if record else 1,
+        "min_metrics_subscribers": 1 if record else 0,
+    }
+    coord = {}
+    for key, value, target in (
+        ("network_config", args.config, (sim, coord)),
+        ("scenario", args.scenario, (sim,)),
+        ("max_steps", args.steps, (sim,)),
+        ("strategy", args.strategy, (coord,)),
+        ("horizon", args.horizon, (coord,)),
+    ):
+        if value is not None:
+            for params in target:
+                params[key] = str(Path(value).resolve()) if key == "network_config" else value
+    if args.horizon is not None and _file_param(args.params_file, "simulator", "forecast_steps") is None:
+        sim["forecast_steps"] = max(60, args.horizon)  # the coordinator must see its whole horizon
+    children = {}
+    if record:
+        children["recorder"] = ("mfd_coordinator.recorder_node", {"bag_path": str(out / "bag")})
+    children["coordinator"] = ("mfd_coordinator.coordinator_node", coord)
+    children["simulator"] = ("mfd_sim.simulator_node", sim)
+    return children
+
+
+def summarise_run(out: Path, config: str | None, record: bool) -> dict:
+    results_path = out / "results.json"
+    summary = {"out": str(out), "results": json.loads(results_path.read_text()) if results_path.exists() else None}
+    bag_path = out / "bag"
+    if record and (bag_path / "metadata.yaml").exists():
+        net = load_network(config)
+        bag = read_bag(bag_path)
+        run = decode_run(bag, dims_of(net))
+        summary["bag"] = {"path": str(bag_path), "topics": bag.topic_counts(), "invalid": len(run.invalid)}
+        summary["commands"] = command_stats(run)
+        try:
+            summary["metrics_from_bag"] = recorded_metrics(net, run).as_dict()
+        except ValueError as err:  # an interrupted run may lack the final state
+            summary["metrics_from_bag"] = {"error": str(err)}
+    return summary
+
+
+def print_summary(summary: dict, file=sys.stdout) -> None:
+    res = summary.get("results")
+    print(f"\n== mfd-suite results ({summary['out']})", file=file)
+    if res is None:
+        print("no results: the simulator did not finish", file=file)
+    else:
+        print(f"{res['network']} / {res['scenario']}: {res['steps']} steps, commands {res['command_sources']}, "
+              f"{res['lockstep_timeouts']} lock-step timeouts, {res['rejected_commands']} rejected", file=file)
+    bag = summary.get("bag")
+    from_bag = summary.get("metrics_from_bag", {})
+    if res is not None:
+        print(f"{'metric':32s}{'simulator':>16s}{'from the bag':>16s}", file=file)
+        for k, v in res["metrics"].items():
+            b = from_bag.get(k)
+            print(f"{k:32s}{v:16.6g}{'' if b is None else format(b, '16.6g')}", file=file)
+    if bag is not None:
+        print(f"bag {bag['path']}: {bag['topics']}", file=file)
+        c = summary["commands"]
+        print(f"commands: {c['statuses']}, solve time mean {c['solve_time_mean_s']:.3f} s, "
+              f"max {c['solve_time_max_s']:.3f} s", file=file)
+    if "error" in from_bag:
+        print(f"metrics from the bag: {from_bag['error']}", file=file)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    out = Path(args.out or Path("results") / "suite" / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    if (out / "bag").exists():
+        print(f"{PROG}: {out / 'bag'} exists already; choose another --out", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    config = args.config or _file_param(args.params_file, "simulator", "network_config") or None
+    try:
+        load_network(config)  # fail here, with one line, rather than in three children
+    except ConfigError as err:
+        print(f"{PROG}: {err}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+    interrupted = threading.Event()
+
+    def on_signal(signum, frame):
+        interrupted.set()
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    env = _env(args.domain_id)
+    children: dict[str, Child] = {}
+    code = 0
+    try:
+        for name, (module, params) in plan_children(args, out).items():
+            children[name] = Child(name, _node_argv(module, args.params_file, params), env, quiet=args.quiet)
+        deadline = time.monotonic() + args.timeout if args.timeout > 0 else None
+        ended = wait_any(list(children.values()), stop, deadline)
+        if ended is not None and ended.name != "simulator":
+            print(f"[suite] {ended.name} ended early (exit code {ended.returncode}):", file=sys.stderr)
+            print("\n".join(ended.lines[-20:]), file=sys.stderr)
+            code = 1
+        elif ended is None and not interrupted.is_set():
+            print(f"[suite] stopping after --timeout {args.timeout:g} s", file=sys.stderr)
+            code = 1
+    finally:
+        # order matters: nothing new after the simulator, and the recorder stops last
+        sim = children.get("simulator")
+        if sim is not None:
+            sim_code = sim.stop()
+            code = code or (1 if sim_code not in (0, None) and not interrupted.is_set() else 0)
+        if "coordinator" in children:
+            children["coordinator"].stop()
+        if "recorder" in children:
+            time.sleep(DRAIN_S)
+            if children["recorder"].stop() not in (0, None):
+                code = code or 1
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    summary = summarise_run(out, config, not args.no_record)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print_summary(summary)
+    if summary["results"] is None and not interrupted.is_set():
+        code = code or 1
+    return 130 if interrupted.is_set() else code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
