@@ -11,6 +11,9 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>mfd_msgs_py</exec_depend>
   <exec_depend>mfd_sim</exec_depend>
+  <!-- the launch file; rosbags (bags) has no rosdep key: it comes from PyPI -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
