@@ -71,6 +71,9 @@ class LPSolver:
     # -- data extraction -------------------------------------------------------------
     def _problem_data(self):
         data, _, inv = self.cpb.problem.get_problem_data(cp.CLARABEL)
+        # The objective's constant (the fixed part of the unfulfilled-charging penalty,
+        # from parameters) is not in `data`: cvxpy keeps it in the solver's inverse data.
+        data["offset"] = float(np.asarray(inv[-1]["offset"]).sum())
         return data, inv
 
     def _extract_structure(self):
@@ -78,7 +81,8 @@ class LPSolver:
         stuffing = next(i for i in inv if type(i).__name__ == "InverseData" and hasattr(i, "minimize"))
         self._offsets = {}
         for name, var in self.cpb.vars.items():
-            self._offsets[name] = (stuffing.var_offsets[var.id], var.shape)
+            # a zero-size variable (no EV group, no boundary) is dropped by cvxpy: no offset
+            self._offsets[name] = (stuffing.var_offsets.get(var.id, 0) if var.size else 0, var.shape)
         A = data["A"].tocsr()
         self._A = A
         z, nl = data["dims"].zero, data["dims"].nonneg
@@ -245,5 +249,7 @@ class LPSolver:
             iterations=int(stats.num_iters or 0),
         )
         if ok:
-            res.values = {name: np.asarray(var.value) for name, var in self.cpb.vars.items()}
+            res.values = {
+                name: np.asarray(var.value) if var.size else np.zeros(var.shape) for name, var in self.cpb.vars.items()
+            }
         return res
