@@ -1,0 +1,233 @@
+"""An independent check of coordinator plans, written from MODEL.md sections 2-5.
+
+It does not use `mfd_coordinator.problem` (nor its layout matrices): it reads
+the solution arrays through the flat index conventions documented in
+`mfd_coordinator.layout` (reshaping them to (H, R, D, G) and friends),
+recomputes every balance step by step with plain numpy, and checks every
+constraint of the linear program of MODEL.md section 4 and the strategy
+restrictions of section 5.  Units are those of the LP: vehicles and steps
+(a flow X veh/h moves X*T_s vehicles in one step).
+
+Index conventions (flat, row-major):
+
+* layer (r, d, l) -> (r*D + d)*G + l          (n, and the released EVs as group 0)
+* edge layer (e, d, l) -> (e*D + d)*G + l     (transfer; e indexes Network.edges)
+* EV layer (r, d, l>=1) -> (r*D + d)*(G-1) + l-1   (queue, to_station, connect, release)
+* buffer layer (o, d, l) -> (o*D + d)*G + l   (buffer, admit, demand)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Report:
+    """Largest violation (vehicles) per constraint family; `failures` lists those above tolerance."""
+
+    tol: float
+    worst: dict = field(default_factory=dict)
+    objective: float = float("nan")
+
+    def add(self, name: str, violation) -> None:
+        v = np.asarray(violation, dtype=float)
+        w = float(v.max()) if v.size else 0.0
+        if not np.isfinite(v).all():
+            w = float("inf")
+        self.worst[name] = max(self.worst.get(name, 0.0), w)
+
+    @property
+    def failures(self) -> dict:
+        return {k: v for k, v in self.worst.items() if v > self.tol}
+
+    def __str__(self) -> str:
+        rows = [f"  {k}: {v:.3g}" + ("  <-- VIOLATED" if v > self.tol else "") for k, v in self.worst.items()]
+        return f"tolerance {self.tol:.3g} vehicles\n" + "\n".join(rows)
+
+
+def next_hops(net) -> np.ndarray:
+    """(R, D) shortest-path next hop (hop count; ties to the lowest region id), -1 at d.
+
+    Written again here (breadth-first search from each destination) rather than
+    taken from mfd_sim, so the sp restriction is checked against MODEL.md itself.
+    """
+    R = net.n_regions
+    nbrs = {r: sorted({int(b) for a, b in net.edges if a == r}) for r in range(R)}
+    hop = -np.ones((R, len(net.destinations)), dtype=int)
+    for k, d in enumerate(net.destinations):
+        dist = np.full(R, -1)
+        dist[d] = 0
+        todo = deque([int(d)])
+        while todo:
+            u = todo.popleft()
+            for v in nbrs[u]:
+                if dist[v] < 0:
+                    dist[v] = dist[u] + 1
+                    todo.append(v)
+        for r in range(R):
+            if r == d or dist[r] < 0:
+                continue
+            best = [j for j in nbrs[r] if dist[j] == dist[r] - 1]
+            hop[r, k] = min(best, key=lambda j: net.region_ids[j])
+    return hop
+
+
+def _boundary_law(rho, rho_j, b_max, alpha):
+    """B(rho) of MODEL.md section 2, veh/h (0 beyond jam density)."""
+    falling = b_max / (1.0 - alpha) * (1.0 - rho / rho_j)
+    return np.maximum(np.where(rho <= alpha * rho_j, b_max, falling), 0.0)
+
+
+def check_plan(
+    net,
+    params,
+    values: dict,
+    strategy: str = "proposed",
+    fulfilment: str = "penalty",
+    unfulfilled_weight: float | None = None,
+    wdm_buffer_weight: float = 1000.0,
+    transfer_cost: float = 0.0,
+    rtol: float = 1e-6,
+) -> Report:
+    """Check an LP solution against MODEL.md; returns a `Report` (see `.failures`).
+
+    The tolerance is `rtol` times the number of vehicles involved (at least 1).
+    The report's `objective` is J recomputed from the states (vehicle-steps) plus
+    the documented extra terms (transfer cost, wdm buffer weight, penalty).
+    """
+    R, D, G = net.n_regions, len(net.destinations), net.n_groups
+    O, E = len(net.origins), len(net.edges)
+    V1 = G - 1
+    ts = net.ts_h
+    L = net.length_km
+    H = values["n"].shape[0]
+
+    n = values["n"].reshape(H, R, D, G)
+    buf = values["buffer"].reshape(H, O, D, G)
+    adm = values["admit"].reshape(H, O, D, G)
+    x = values["transfer"].reshape(H, E, D, G)
+    ex = values["exit"].reshape(H, D)
+    que = values["queue"].reshape(H, R, D, V1)
+    ch = values["to_station"].reshape(H, R, D, V1)
+    conn = values["connect"].reshape(H, R, D, V1)
+    chg = values["chargers"].reshape(H, R)
+
+    n0 = np.asarray(params.n0, float).reshape(R, D, G)
+    b0 = np.asarray(params.buffer0, float).reshape(O, D, G)
+    q0 = np.asarray(params.queue0, float).reshape(R, D, V1)
+    c0 = np.asarray(params.chargers0, float).reshape(R)
+    dem = np.asarray(params.demand, float).reshape(H, O, D, G)
+    rel_known = np.asarray(params.release, float).reshape(H, R, D, V1)
+
+    scale = max(1.0, float(n0.sum() + b0.sum() + q0.sum() + c0.sum() + dem.sum()))
+    rep = Report(tol=rtol * scale)
+
+    def start(state, init):
+        return np.concatenate([init[None], state[:-1]], axis=0)
+
+    n_at, buf_at, que_at, chg_at = start(n, n0), start(buf, b0), start(que, q0), start(chg, c0)
+    nhat_at = n_at.sum(axis=(2, 3))  # (H, R)
+    rho_at = nhat_at / L
+
+    # -- non-negativity of every flow and state
+    for name, a in (("n", n), ("buffer", buf), ("admit", adm), ("transfer", x), ("exit", ex),
+                    ("queue", que), ("to_station", ch), ("connect", conn), ("chargers", chg)):
+        rep.add(f"nonneg {name}", -a)
+
+    # -- outflow of every layer: transfers out + station entries + exit
+    out = np.zeros((H, R, D, G))
+    for e, (a, _) in enumerate(net.edges):
+        out[:, a] += x[:, e]
+    out[:, :, :, 1:] += ch
+    for k, d in enumerate(net.destinations):
+        out[:, d, k, 0] += ex[:, k]
+
+    # -- MFD: q_rd^l <= v_f rho_rd^l, and q_hat <= q_c - w (rho_hat - rho_c)
+    v_f = net.q_c / net.rho_c
+    w = net.q_c / (net.rho_j - net.rho_c)
+    rep.add("MFD free flow per layer", out - (v_f * ts / L)[None, :, None, None] * n_at)
+    rep.add("MFD free flow, region", out.sum(axis=(2, 3)) - v_f * rho_at * ts)
+    rep.add("MFD congested branch", out.sum(axis=(2, 3)) - (net.q_c - w * (rho_at - net.rho_c)) * ts)
+
+    # -- boundary capacity into the receiving region
+    j = net.edges[:, 1]
+    cap_e = _boundary_law(rho_at[:, j], net.rho_j[j], net.b_max[j], net.alpha[j]) * ts  # (H, E)
+    rep.add("boundary capacity", x.sum(axis=(2, 3)) - cap_e)
+
+    # -- entry capacity of each origin (same law, receiving region = origin)
+    o = net.origins
+    cap_o = _boundary_law(rho_at[:, o], net.rho_j[o], net.b_max[o], net.alpha[o]) * ts  # (H, O)
+    rep.add("entry capacity", adm.sum(axis=(2, 3)) - cap_o)
+
+    # -- pre-entry buffers (eq. buffer) and 0 <= admitted <= available
+    rep.add("buffer balance", np.abs(buf - (buf_at - adm + dem)))
+    rep.add("admit <= available", adm - (buf_at + dem))
+
+    # -- EV releases: known schedule plus connections exactly tau_l steps earlier
+    released = rel_known.copy()
+    for l in range(1, G):
+        tau = int(net.charging_steps[l])
+        if tau < H:
+            released[tau:, :, :, l - 1] += conn[: H - tau, :, :, l - 1]
+
+    # -- regional vehicle balance (eq. density_dyna, in vehicles)
+    inflow = np.zeros((H, R, D, G))
+    for e, (_, b) in enumerate(net.edges):
+        inflow[:, b] += x[:, e]
+    entered = np.zeros((H, R, D, G))
+    for i, oi in enumerate(net.origins):
+        entered[:, oi] += adm[:, i]
+    back = np.zeros((H, R, D, G))
+    back[:, :, :, 0] = released.sum(axis=3)  # finished EVs rejoin as group 0, same destination
+    expect_n = n_at + inflow - out + entered + back
+    rep.add("vehicle balance", np.abs(n - expect_n))
+
+    # -- charging stations (eq. cs1 ... qrdout)
+    # r^q + r^c = arrivals, w^q <= Q(k): connections r^c + w^q can be split so iff
+    # 0 <= connect <= arrivals + Q(k), and then Q(k+1) = Q(k) + arrivals - connect.
+    rep.add("connect <= arrivals + queue", conn - (ch + que_at))
+    rep.add("queue balance", np.abs(que - (que_at + ch - conn)))
+    rep.add("queue cap", que.sum(axis=(2, 3)) - net.queue)
+    rep.add("charger balance", np.abs(chg - (chg_at + conn.sum(axis=(2, 3)) - released.sum(axis=(2, 3)))))
+    rep.add("charger cap", chg - net.chargers)
+
+    # -- jam density
+    rep.add("jam density", n.sum(axis=(2, 3)) / L - net.rho_j)
+
+    # -- charging fulfilment (eq. C_fulfillment)
+    unfulfilled = float(params.unfulfilled0) + float(dem[..., 1:].sum()) - float(conn.sum())
+    if fulfilment == "hard":
+        rep.add("fulfilment S^d(T) = S^c(T)", abs(unfulfilled))
+
+    # -- strategy restrictions (MODEL.md section 5)
+    if strategy == "nc":
+        rep.add("nc: EV transfers", np.abs(x[..., 1:]))
+        not_origin = np.setdiff1d(np.arange(R), net.origins)
+        rep.add("nc: charging outside origins", np.abs(ch[:, not_origin]))
+    elif strategy == "sp":
+        hop = next_hops(net)
+        src, dst = net.edges[:, 0], net.edges[:, 1]
+        off_path = hop[src, :] != dst[:, None]  # (E, D)
+        rep.add("sp: flow off the shortest-path next hop", np.abs(x * off_path[None, :, :, None]))
+    elif strategy == "wdm":
+        # no holding: a vehicle stays buffered only if the origin cannot take more
+        # (entry capacity binding, or the origin at jam density after the step)
+        held = buf.sum(axis=(2, 3))  # (H, O)
+        slack_entry = cap_o - adm.sum(axis=(2, 3))
+        slack_jam = net.rho_j[o] * L[o] - n[:, o].sum(axis=(2, 3))
+        rep.add("wdm: held while the origin can receive", np.minimum(held, np.minimum(slack_entry, slack_jam)))
+
+    # -- objective: J = sum over the horizon of the vehicles in the system, plus the
+    # documented extra terms
+    J = float(n.sum() + buf.sum() + que.sum() + chg.sum())
+    J += transfer_cost * float(x.sum())
+    if strategy == "wdm":
+        J += wdm_buffer_weight * float(buf.sum())
+    if fulfilment == "penalty":
+        weight = float(H if unfulfilled_weight is None else unfulfilled_weight)
+        J += weight * unfulfilled
+    rep.objective = J
+    return rep

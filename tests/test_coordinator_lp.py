@@ -1,0 +1,439 @@
+"""The coordinator's LP (MODEL.md section 4): DPP form, hand-computed optima, all
+solver routes, the independent evaluator (tests/lp_evaluator.py), the
+strategies' restrictions in the plan, and plans turned into commands.
+
+Units of the LP are vehicles and steps.  The hand-computed cases use the
+paper's region (rho_c 30, rho_J 130, q_c 1800 veh/h: v_f 60 km/h, w 18 km/h;
+B_max 2000 veh/h; alpha 0.25; L_r 1 km) and either
+* T_s = 36 s = 0.01 h: a layer can send at most v_f*T_s/L = 0.6 of its vehicles
+  in a step, the congested branch allows (q_c + w rho_c) T_s - w T_s/L n =
+  23.4 - 0.18 n vehicles a step, B_max T_s = 20 vehicles; or
+* T_s = 60 s: v_f*T_s/L = 1, a region can empty in one step; the congested
+  branch allows 39 - 0.3 n, B_max T_s = 33.3 vehicles.
+The objective counts the vehicles present after every step of the horizon
+(buffers, network, queues, chargers), in vehicle-steps; `transfer_cost=0`
+removes the tie-break term so the optimum is the hand-computed total time.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lp_evaluator import check_plan, next_hops
+from mfd_coordinator.plan import ZERO_FLOW, plan_commands
+from mfd_coordinator.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
+from mfd_coordinator.solvers import LPSolver, SolverSettings
+from mfd_coordinator.state_io import lp_parameters
+from mfd_sim.command import default_command, validate_command
+from mfd_sim.model import demand_series, shortest_path_next_hop
+from mfd_sim.network import grid_network_dict, load_network, network_from_dict
+from mfd_sim.plant import Plant, empty_state
+from netfactory import line_dict, net_dict, single_dict
+
+ROUTES = ("highs", "highs-ipm", "clarabel")
+G0 = [{"name": "g0", "charging_steps": 0, "share": 1.0}]
+EV2 = [  # one EV group charging for tau = 2 steps
+    {"name": "g0", "charging_steps": 0, "share": 0.5},
+    {"name": "ev", "charging_steps": 2, "share": 0.5},
+]
+
+
+def solve(net, state, H, forecast=None, route="highs", **problem_kw):
+    """Build, solve once; returns (result, parameters, compiled problem)."""
+    problem_kw.setdefault("transfer_cost", 0.0)
+    cpb = build_problem(net, ProblemSettings(horizon=H, **problem_kw))
+    lay = cpb.layout
+    f = np.zeros((H, lay.O, lay.D, lay.G)) if forecast is None else forecast
+    par = lp_parameters(lay, state, f, H)
+    res = LPSolver(cpb, SolverSettings(route=route)).solve(par)
+    return res, par, cpb
+
+
+def state_with(net, n=None, buffer=None, queue=None, release=None):
+    """A plant state holding these vehicles, with consistent counters (S^a, S^d, S^c)."""
+    s = empty_state(net)
+    for name, a in (("n", n), ("buffer", buffer), ("queue", queue), ("release", release)):
+        if a is not None:
+            getattr(s, name)[...] = a
+    s.requested = s.vehicles_present()
+    connected = s.release[:, :, 1:].sum()
+    s.ev_requested = float(s.n[:, :, 1:].sum() + s.buffer[:, :, 1:].sum() + s.queue.sum() + connected)
+    s.connected = float(connected)
+    return s
+
+
+def assert_evaluator_agrees(net, par, res, **kw):
+    rep = check_plan(net, par, res.values, **kw)
+    assert not rep.failures, str(rep)
+    assert rep.objective == pytest.approx(res.objective, rel=1e-6, abs=1e-6)
+    return rep
+
+
+# ------------------------------------------------------------------ DPP and fixed matrix
+
+
+@pytest.mark.parametrize("fulfilment", ["penalty", "hard"])
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_problem_is_dpp_and_only_b_changes(strategy, fulfilment):
+    net = network_from_dict(grid_network_dict(2, 2, origins=[1, 4], destinations=[2, 3], base=line_dict(2)))
+    H = 4
+    cpb = build_problem(net, ProblemSettings(horizon=H, strategy=strategy, fulfilment=fulfilment))
+    assert cpb.problem.is_dpp()
+    assert all(c.is_dcp() for c in cpb.problem.constraints)
+    lay = cpb.layout
+    V = len(lay.ev_layers)
+    rng = np.random.default_rng(3)
+
+    def data_for(seed_scale):
+        p = LPParameters(
+            n0=rng.uniform(0, 10, lay.M) * seed_scale,
+            buffer0=rng.uniform(0, 5, lay.O * lay.D * lay.G) * seed_scale,
+            queue0=rng.uniform(0, 1, V) * seed_scale,
+            chargers0=rng.uniform(0, 3, lay.R) * seed_scale,
+            demand=rng.uniform(0, 4, (H, lay.O * lay.D * lay.G)) * seed_scale,
+            release=rng.uniform(0, 1, (H, V)) * seed_scale,
+            unfulfilled0=7.0 * seed_scale,
+        )
+        cpb.set_parameters(p)
+        data, _, _ = cpb.problem.get_problem_data(cp.CLARABEL)
+        return data
+
+    d1, d2 = data_for(1.0), data_for(2.0)
+    A1, A2 = d1["A"].tocsr(), d2["A"].tocsr()
+    assert A1.shape == A2.shape
+    assert (A1 != A2).nnz == 0  # the constraint matrix never changes ...
+    np.testing.assert_array_equal(d1["c"], d2["c"])  # ... nor the cost
+    assert not np.allclose(d1["b"], d2["b"])  # only the right-hand side does
+
+
+# ------------------------------------------------------------------ hand-computed optima
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_one_region_vehicles_exit_at_the_mfd_rate(route):
+    # One region, origin and destination at once, T_s = 36 s, 10 vehicles, no demand.
+    # rho = 10 <= rho_c: the free-flow bound 0.6 n binds (the congested one allows
+    # 23.4 - 1.8 = 21.6).  Exiting as fast as possible is optimal (every vehicle
+    # still present costs one vehicle-step), so n(k) = 10 * 0.4^(k+1) after step k:
+    # J = 10 (0.4 + 0.16 + 0.064 + 0.0256 + 0.01024) = 6.5984 over H = 5.
+    net = network_from_dict(single_dict(groups=G0))
+    s = state_with(net, n=np.full((1, 1, 1), 10.0))
+    res, par, _ = solve(net, s, 5, route=route)
+    assert res.ok, res.status
+    assert res.objective == pytest.approx(6.5984, rel=1e-6)
+    np.testing.assert_allclose(res.values["exit"][:, 0], 10 * 0.6 * 0.4 ** np.arange(5), atol=1e-5)
+    assert_evaluator_agrees(net, par, res)
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_one_region_entry_capacity_holds_demand_in_the_buffer(route):
+    # Same region, empty, 30 vehicles request entry in step 0 only, H = 4.
+    # Entry capacity B_max T_s = 20 (rho <= alpha rho_J = 32.5 throughout).
+    # step 0: admit 20, nothing to exit yet (n(0) = 0 at the start): n 20, buffer 10 -> 30
+    # step 1: admit 10, exit 0.6*20 = 12 (congested bound 23.4 - 3.6 = 19.8): n 18 -> 18
+    # step 2: exit 10.8 -> n 7.2;  step 3: exit 4.32 -> n 2.88
+    # J = 30 + 18 + 7.2 + 2.88 = 58.08
+    net = network_from_dict(single_dict(groups=G0))
+    f = np.zeros((4, 1, 1, 1))
+    f[0] = 30.0
+    res, par, _ = solve(net, empty_state(net), 4, forecast=f, route=route)
+    assert res.ok, res.status
+    assert res.objective == pytest.approx(58.08, rel=1e-6)
+    np.testing.assert_allclose(res.values["admit"][:, 0], [20, 10, 0, 0], atol=1e-5)
+    assert_evaluator_agrees(net, par, res)
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_two_region_line_boundary_capacity_binds(route):
+    # Line 1 - 2, origin 1, destination 2, B_max = 1000 veh/h -> 10 vehicles a step.
+    # 30 vehicles in region 1 heading for 2, T_s = 36 s, H = 4.
+    # Region 1 could send min(0.6 n1, 23.4 - 0.18 n1) = 18 at n1 = 30, but the
+    # boundary takes 10 (region 2 stays below 32.5 veh/km).  Region 2 exits 0.6 n2.
+    # step 0: x 10, exit 0            -> n = (20, 10)     sum 30
+    # step 1: x min(12, 10) = 10, e 6 -> n = (10, 14)     sum 24
+    # step 2: x 6, e 8.4              -> n = (4, 11.6)    sum 15.6
+    # step 3: x 2.4, e 6.96           -> n = (1.6, 7.04)  sum 8.64
+    # J = 78.24 (moving faster is impossible, exiting later never helps).
+    net = network_from_dict(line_dict(2, groups=G0, region={"b_max": 1000.0}))
+    n = np.zeros((2, 1, 1))
+    n[0, 0, 0] = 30.0
+    res, par, _ = solve(net, state_with(net, n=n), 4, route=route)
+    assert res.ok, res.status
+    assert res.objective == pytest.approx(78.24, rel=1e-6)
+    np.testing.assert_allclose(res.values["exit"][:, 0], [0, 6, 8.4, 6.96], atol=1e-5)
+    np.testing.assert_allclose(res.values["transfer"][:3, 0], [10, 10, 6], atol=1e-5)  # edge 1->2
+    assert_evaluator_agrees(net, par, res)
+
+
+def ev_single():
+    # One region, T_s = 60 s (a region can empty in one step), one EV group with
+    # tau = 2, two chargers.  4 EVs with charging demand in the network.
+    net = network_from_dict(single_dict(groups=EV2, sampling_time_s=60, region={"chargers": 2.0}))
+    n = np.zeros((1, 1, 2))
+    n[0, 0, 1] = 4.0
+    return net, state_with(net, n=n)
+
+
+# Hand computation for ev_single (both fulfilment modes):
+# step 0: all 4 go to the station; 2 connect (C_bar = 2), 2 queue       -> present 4
+# step 1: chargers full (nothing released before tau = 2 steps)         -> 4
+# step 2: the first 2 are released (connected at step 0) and rejoin the
+#         network as group 0; the 2 queued connect                      -> 4
+# step 3: the 2 released exit; nobody is released (none connected at 1) -> 2
+# step 4: the last 2 are released                                       -> 2
+# step 5: they exit                                                     -> 0
+# J(H = 6) = 4+4+4+2+2+0 = 16;  J(H = 3) = 12 (all 4 connected by step 2).
+# An EV may not exit before it has charged and the chargers bound the
+# connections, so nothing does better.
+@pytest.mark.parametrize("route", ROUTES)
+@pytest.mark.parametrize("fulfilment", ["penalty", "hard"])
+@pytest.mark.parametrize("H, expected", [(6, 16.0), (3, 12.0)])
+def test_ev_must_charge_before_exit_charger_capacity_binds(route, fulfilment, H, expected):
+    net, s = ev_single()
+    res, par, _ = solve(net, s, H, route=route, fulfilment=fulfilment)
+    assert res.ok, res.status
+    assert res.objective == pytest.approx(expected, rel=1e-6)
+    np.testing.assert_allclose(res.values["connect"][:3, 0], [2, 0, 2], atol=1e-5)
+    np.testing.assert_allclose(res.values["chargers"][:, 0], [2, 2, 2, 2, 0, 0][:H], atol=1e-5)
+    assert_evaluator_agrees(net, par, res, fulfilment=fulfilment)
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_ev_short_horizon_penalty_and_hard_infeasible(route):
+    # H = 2: only 2 of the 4 EVs can be connected (chargers full until step 2).
+    # penalty: J = 4 + 4 vehicle-steps + weight * 2 unfulfilled = 8 + 10*2 = 28;
+    # hard: S^d(T) = S^c(T) cannot hold -> a failed status, never an exception.
+    net, s = ev_single()
+    res, par, _ = solve(net, s, 2, route=route, unfulfilled_weight=10.0)
+    assert res.ok, res.status
+    assert res.objective == pytest.approx(28.0, rel=1e-6)
+    assert_evaluator_agrees(net, par, res, unfulfilled_weight=10.0)
+    res, _, _ = solve(net, s, 2, route=route, fulfilment="hard")
+    assert not res.ok and "infeasible" in res.status
+    assert np.isnan(res.objective) and res.values == {}
+
+
+@pytest.mark.parametrize("route", ROUTES)
+@pytest.mark.parametrize("fulfilment", ["penalty", "hard"])
+def test_three_region_line_ev_charges_in_the_middle(route, fulfilment):
+    # Line 1 - 2 - 3, origin 1, destination 3, T_s = 60 s; only region 2 has a
+    # charger (C_bar = 1); tau = 2.  Two EVs in region 1 heading for 3.
+    # step 0: both cross 1 -> 2                                   present 2
+    # step 1: both enter the station of 2: one connects, one queues      2
+    # step 2: charger busy                                               2
+    # step 3: first released (rejoins as group 0 in 2), second connects  2
+    # step 4: first crosses 2 -> 3                                       2
+    # step 5: first exits; second released                               1
+    # step 6: second crosses 2 -> 3                                      1
+    # step 7: second exits                                               0
+    # J(H = 8) = 2*5 + 1 + 1 = 12.  H = 5 (both connected by step 3): J = 10.
+    regions = {1: {"chargers": 0.0}, 2: {"chargers": 1.0}, 3: {"chargers": 0.0}}
+    net = network_from_dict(line_dict(3, groups=EV2, sampling_time_s=60, regions=regions))
+    n = np.zeros((3, 1, 2))
+    n[0, 0, 1] = 2.0
+    s = state_with(net, n=n)
+    for H, expected in ((8, 12.0), (5, 10.0)):
+        res, par, _ = solve(net, s, H, route=route, fulfilment=fulfilment)
+        assert res.ok, res.status
+        assert res.objective == pytest.approx(expected, rel=1e-6)
+        assert res.values["connect"].sum() == pytest.approx(2.0, abs=1e-5)
+        assert_evaluator_agrees(net, par, res, fulfilment=fulfilment)
+    res, _, _ = solve(net, s, 3, route=route, fulfilment="hard")  # the second cannot connect by step 2
+    assert not res.ok
+
+
+def test_objective_includes_the_constant_penalty_of_known_unfulfilled_evs():
+    # The penalty weight * (S^d(0) - S^c(0) + EV demand) is a constant of the solve
+    # (parameters only).  Every route must report it: without it the objective of
+    # ev_single with H = 6 would read 16 - 6*4 = -8.
+    net, s = ev_single()
+    objs = [solve(net, s, 6, route=r)[0].objective for r in ROUTES + ("cvxpy-clarabel",)]
+    np.testing.assert_allclose(objs, 16.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("route", ROUTES + ("cvxpy-clarabel", "cvxpy-highs"))
+def test_networks_without_ev_groups_or_boundaries_solve_on_every_route(route):
+    # zero-size variables (no EV layer, no edge) must not break the solver routes
+    net = network_from_dict(single_dict(groups=G0))
+    res, par, cpb = solve(net, state_with(net, n=np.full((1, 1, 1), 10.0)), 5, route=route)
+    assert res.ok, res.status
+    assert res.values["transfer"].shape == (5, 0) and res.values["queue"].shape == (5, 0)
+    cmds = plan_commands(net, cpb.layout, res.values, par)
+    for c in cmds:
+        validate_command(net, c)
+
+
+# ------------------------------------------------------------------ strategies agree without congestion
+
+
+def uncongested_grid(groups=G0, **kw):
+    """2x2 grid: origins 1 and 4, destinations 2 and 3, light traffic, T_s = 60 s."""
+    base = net_dict([1], [], [1], [1], groups=groups, sampling_time_s=60, **kw)
+    return network_from_dict(grid_network_dict(2, 2, origins=[1, 4], destinations=[2, 3], base=base))
+
+
+def test_without_congestion_and_evs_all_strategies_have_the_same_optimum():
+    net = uncongested_grid()
+    H = 8
+    n = np.zeros((4, 2, 1))
+    n[:, :, 0] = [[3, 1], [0, 2], [4, 0], [2, 2]]  # densities far below rho_c
+    f = np.full((H, 2, 2, 1), 1.5)
+    s = state_with(net, n=n)
+    objs = {}
+    for strategy in STRATEGIES:
+        res, par, _ = solve(net, s, H, forecast=f, strategy=strategy)
+        assert res.ok, res.status
+        assert_evaluator_agrees(net, par, res, strategy=strategy)
+        objs[strategy] = res.objective
+        if strategy == "wdm":
+            assert res.values["buffer"].max() < 1e-6  # nobody is held: nothing limits entry
+    assert max(objs.values()) - min(objs.values()) < 1e-6 * objs["proposed"], objs
+
+
+# ------------------------------------------------------------------ evaluator on the default case
+
+
+@pytest.fixture(scope="module")
+def loaded_default():
+    """The 16-region case after 20 plant steps of heavy demand under the default command."""
+    net = load_network()
+    sc = net.scenario("heavy")
+    plant = Plant(net, sc)
+    for _ in range(20):
+        plant.step()
+    s = plant.state
+    assert s.n.sum() > 100 and s.release.sum() > 50  # vehicles travelling and charging
+    return net, sc, s
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_default_case_plans_satisfy_every_constraint(loaded_default, strategy):
+    net, sc, s = loaded_default
+    H = 6
+    f = demand_series(net, sc, s.step, H)
+    res, par, cpb = solve(net, s, H, forecast=f, strategy=strategy, transfer_cost=1e-3)
+    assert res.ok, res.status
+    assert_evaluator_agrees(net, par, res, strategy=strategy, transfer_cost=1e-3)
+    cmds = plan_commands(net, cpb.layout, res.values, par, admit_all=strategy == "wdm")
+    assert len(cmds) == H
+    for c in cmds:
+        validate_command(net, c)
+        assert all(np.isfinite(a).all() for a in c.arrays())
+    if strategy == "sp":  # commands follow shortest paths too
+        on_path = (next_hops(net)[net.edges[:, 0]] == net.edges[:, 1][:, None])[None, :, :, None]
+        assert max(float(np.abs(c.route * ~on_path[0]).max()) for c in cmds) == 0.0
+    if strategy == "nc":  # EVs never cross a boundary
+        # (EVs the default command let travel sit outside the origins in this loaded
+        # state: nc plans them no flow, so their zero-flow share is "charge here")
+        assert max(float(c.route[:, :, 1:].max()) for c in cmds) == 0.0
+
+
+def test_default_case_plan_from_clarabel_and_hard_fulfilment(loaded_default):
+    # an interior-point solution (not a vertex) passes the evaluator too; and the
+    # hard version on a horizon long enough for every EV present to connect
+    net, sc, s = loaded_default
+    H = 5
+    f = demand_series(net, sc, s.step, H)
+    res, par, _ = solve(net, s, H, forecast=f, route="clarabel")
+    assert res.ok, res.status
+    assert_evaluator_agrees(net, par, res)
+    small = state_with(net, n=s.n * 0.05)  # few EVs: chargers can take them all at once
+    res, par, _ = solve(net, small, H, fulfilment="hard")
+    assert res.ok, res.status
+    assert_evaluator_agrees(net, par, res, fulfilment="hard")
+
+
+def test_evaluator_catches_broken_plans(loaded_default):
+    # the evaluator is only worth something if it fails on wrong plans
+    net, sc, s = loaded_default
+    H = 5
+    res, par, _ = solve(net, s, H, forecast=demand_series(net, sc, s.step, H), strategy="proposed")
+    assert not check_plan(net, par, res.values).failures
+    bad = {k: v.copy() for k, v in res.values.items()}
+    bad["exit"][0] += 5.0  # exits that the balance does not account for
+    assert "vehicle balance" in check_plan(net, par, bad).failures
+    bad = {k: v.copy() for k, v in res.values.items()}
+    bad["connect"] = np.roll(bad["connect"], 1, axis=0)  # releases no longer tau steps after connection
+    assert check_plan(net, par, bad).failures
+    rep = check_plan(net, par, res.values, strategy="sp")  # an unrestricted plan breaks sp's rule
+    assert "sp: flow off the shortest-path next hop" in rep.failures
+    rep = check_plan(net, par, res.values, strategy="nc")
+    assert set(rep.failures) & {"nc: EV transfers", "nc: charging outside origins"}
+
+
+def test_evaluator_shortest_paths_match_the_plant():
+    # the evaluator's own breadth-first search and the plant's next hops agree
+    for net in (load_network(), uncongested_grid(), network_from_dict(line_dict(3))):
+        np.testing.assert_array_equal(next_hops(net), shortest_path_next_hop(net))
+
+
+# ------------------------------------------------------------------ plans -> commands
+
+
+def test_zero_flow_layers_take_the_default_shares(loaded_default):
+    net, sc, s = loaded_default
+    H = 5
+    res, par, cpb = solve(net, s, H, forecast=demand_series(net, sc, s.step, H))
+    lay = cpb.layout
+    cmds = plan_commands(net, lay, res.values, par)
+    d = default_command(net)
+    x = res.values["transfer"]
+    out = x @ lay.edge_out.T + res.values["to_station"] @ lay.ev_to_layer.T + res.values["exit"] @ lay.exit_to_layer.T
+    for k, c in enumerate(cmds):
+        zero = (out[k] <= ZERO_FLOW).reshape(lay.R, lay.D, lay.G)
+        assert zero.any()  # the default case always has empty layers
+        np.testing.assert_array_equal(c.charge[zero], d.charge[zero])
+        zero_e = zero[net.edges[:, 0]]
+        np.testing.assert_array_equal(c.route[zero_e], d.route[zero_e])
+
+
+def test_commands_of_an_empty_network_are_the_default_command():
+    net = load_network()
+    res, par, cpb = solve(net, empty_state(net), 3)
+    assert res.ok
+    d = default_command(net)
+    for c in plan_commands(net, cpb.layout, res.values, par):
+        validate_command(net, c)
+        for a, b in zip(c.arrays(), d.arrays()):
+            np.testing.assert_array_equal(a, b)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    zero_frac=st.floats(0.0, 1.0),
+    tiny=st.sampled_from([0.0, ZERO_FLOW / 2, ZERO_FLOW, 2 * ZERO_FLOW, 1e-3]),
+)
+def test_plan_commands_always_valid_for_any_nonnegative_plan(seed, zero_frac, tiny):
+    # not only LP optima: any non-negative arrays (with exact zeros, values at the
+    # zero-flow threshold, small negative solver dust) give valid commands
+    net = uncongested_grid(groups=EV2)
+    H = 3
+    cpb = _grid_problem(net, H)
+    lay = cpb.layout
+    rng = np.random.default_rng(seed)
+    values = {}
+    for name, var in cpb.vars.items():
+        a = rng.exponential(1.0, var.shape)
+        a[rng.random(var.shape) < zero_frac] = 0.0
+        a[rng.random(var.shape) < 0.2] = tiny
+        a[rng.random(var.shape) < 0.05] = -1e-9
+        values[name] = a
+    par = lp_parameters(lay, empty_state(net), rng.exponential(1.0, (H, lay.O, lay.D, lay.G)) * (rng.random() < 0.5), H)
+    for c in plan_commands(net, lay, values, par, admit_all=bool(seed % 2)):
+        validate_command(net, c)
+        assert all(np.isfinite(a).all() for a in c.arrays())
+
+
+_PROBLEMS: dict = {}
+
+
+def _grid_problem(net, H):
+    key = (net.name, H)
+    if key not in _PROBLEMS:
+        _PROBLEMS[key] = build_problem(net, ProblemSettings(horizon=H))
+    return _PROBLEMS[key]
