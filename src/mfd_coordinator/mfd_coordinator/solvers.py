@@ -69,15 +69,18 @@ class LPSolver:
         self._extract_structure()
 
     # -- data extraction -------------------------------------------------------------
-    def _problem_data(self):
-        data, _, inv = self.cpb.problem.get_problem_data(cp.CLARABEL)
-        # The objective's constant (the fixed part of the unfulfilled-charging penalty,
-        # from parameters) is not in `data`: cvxpy keeps it in the solver's inverse data.
-        data["offset"] = float(np.asarray(inv[-1]["offset"]).sum())
-        return data, inv
+    def _problem_data(self) -> dict:
+        """c, the objective's constant and b for the current parameter values.
+
+        `apply_parameters` is the cheap part of cvxpy's compilation (a sparse
+        product); A never changes, so it is not rebuilt.
+        """
+        c, d, _, b = self._param_prob.apply_parameters()
+        return {"c": np.asarray(c), "offset": float(np.asarray(d).sum()), "b": np.asarray(b)}
 
     def _extract_structure(self):
-        data, inv = self._problem_data()
+        data, _, inv = self.cpb.problem.get_problem_data(cp.CLARABEL)
+        self._param_prob = data["param_prob"]
         stuffing = next(i for i in inv if type(i).__name__ == "InverseData" and hasattr(i, "minimize"))
         self._offsets = {}
         for name, var in self.cpb.vars.items():
@@ -85,6 +88,7 @@ class LPSolver:
             self._offsets[name] = (stuffing.var_offsets.get(var.id, 0) if var.size else 0, var.shape)
         A = data["A"].tocsr()
         self._A = A
+        self._A_csc = A.tocsc()
         z, nl = data["dims"].zero, data["dims"].nonneg
         self._z = z
         m, nv = A.shape
@@ -134,7 +138,7 @@ class LPSolver:
             route = self.settings.route
             if route.startswith("cvxpy-"):
                 return self._solve_cvxpy(route, t0)
-            data, _ = self._problem_data()
+            data = self._problem_data()
             if route == "clarabel":
                 return self._solve_clarabel(data, t0)
             return self._solve_highs(data, t0, warm=(route == "highs"))
@@ -205,7 +209,7 @@ class LPSolver:
     def _solve_clarabel(self, data, t0) -> SolveResult:
         import clarabel
 
-        A = data["A"].tocsc()
+        A = self._A_csc
         P = sp.csc_matrix((self._n, self._n))
         cones = [clarabel.ZeroConeT(self._z), clarabel.NonnegativeConeT(A.shape[0] - self._z)]
         st = clarabel.DefaultSettings()

@@ -1,0 +1,186 @@
+"""`mfd-bench`: time the rolling-horizon solve, route by route, and its scaling.
+
+Every case runs in a child process of its own (so its peak memory can be read
+and a solve that runs away can be stopped at a wall-clock limit) on states
+taken from the plant under the default command (a loaded network, heavy
+demand).  Printed as a table and written as CSV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import multiprocessing as mp
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _states(net, scenario, first: int, count: int):
+    from mfd_sim.runner import run_plant
+
+    _, _, plant = run_plant(net, scenario, max_steps=first)
+    states = [plant.state.copy()]
+    for _ in range(count - 1):
+        plant.step()
+        states.append(plant.state.copy())
+    return states
+
+
+def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
+    """Child process: build once, solve `reps` consecutive states, report timings."""
+    try:
+        from mfd_sim.model import demand_series
+        from mfd_sim.network import grid_network_dict, load_network, network_from_dict
+
+        from .plan import plan_commands
+        from .problem import ProblemSettings, build_problem
+        from .solvers import LPSolver, SolverSettings
+        from .state_io import lp_parameters
+
+        net = load_network() if grid == (4, 4) else network_from_dict(grid_network_dict(*grid))
+        sc = net.scenario("heavy")
+        states = _states(net, sc, first_step, reps)
+        settings = ProblemSettings(horizon=horizon)
+        solver_settings = SolverSettings(route=route, time_limit_s=time_limit)
+        t = time.perf_counter()
+        cpb = build_problem(net, settings)
+        lp = LPSolver(cpb, solver_settings)
+        compile_s = time.perf_counter() - t
+        rows = []
+        for i, st in enumerate(states):
+            t0 = time.perf_counter()
+            if naive and i > 0:
+                cpb = build_problem(net, settings)
+                lp = LPSolver(cpb, solver_settings)
+            values = lp_parameters(cpb.layout, st, demand_series(net, sc, st.step, horizon), horizon)
+            res = lp.solve(values)
+            t1 = time.perf_counter()
+            if res.ok:
+                plan_commands(net, cpb.layout, res.values, values, steps=1)
+            t2 = time.perf_counter()
+            rows.append(
+                dict(
+                    status=res.status,
+                    objective=res.objective,
+                    setup_s=res.setup_time_s if not naive or i == 0 else (t1 - t0) - res.solve_time_s,
+                    solve_s=res.solve_time_s,
+                    command_s=t2 - t1,
+                    total_s=t2 - t0,
+                    iterations=res.iterations,
+                )
+            )
+        q.put(dict(sizes=lp.sizes(), compile_s=compile_s, rows=rows,
+                   peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0))
+    except Exception as err:  # noqa: BLE001 -- reported in the table
+        q.put(dict(error=f"{type(err).__name__}: {err}"))
+
+
+def run_case(grid, horizon, route, reps=3, naive=False, time_limit=120.0, wall_limit=900.0, first_step=30):
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_case, args=(q, grid, horizon, route, reps, naive, time_limit, first_step))
+    t = time.perf_counter()
+    p.start()
+    p.join(wall_limit)
+    if p.is_alive():
+        p.terminate()
+        p.join()
+        return dict(error=f"wall limit {wall_limit:.0f} s reached")
+    out = q.get() if not q.empty() else dict(error=f"child exited with code {p.exitcode}")
+    out["wall_s"] = time.perf_counter() - t
+    return out
+
+
+def _summary(name, grid, horizon, route, out):
+    base = dict(case=name, grid=f"{grid[0]}x{grid[1]}", horizon=horizon, route=route)
+    if "error" in out:
+        return {**base, "status": out["error"]}
+    rows = out["rows"]
+    first, rest = rows[0], rows[1:] or rows[:1]
+    med = lambda k: float(np.median([r[k] for r in rest]))  # noqa: E731
+    return {
+        **base,
+        "status": ",".join(sorted({r["status"] for r in rows})),
+        **out["sizes"],
+        "compile_s": round(out["compile_s"], 3),
+        "first_solve_s": round(first["solve_s"], 3),
+        "setup_s": round(med("setup_s"), 4),
+        "solve_s": round(med("solve_s"), 3),
+        "command_s": round(med("command_s"), 4),
+        "total_s": round(med("total_s"), 3),
+        "iterations": int(med("iterations")),
+        "objective": round(float(np.median([r["objective"] for r in rows])), 4),
+        "peak_mb": round(out["peak_mb"], 0),
+    }
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, Python {platform.python_version()}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="mfd-bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="bench-results", help="folder for bench.csv")
+    ap.add_argument("--horizon", type=int, default=60, help="horizon of the route comparison (default 60)")
+    ap.add_argument("--routes", default="highs,highs-ipm,clarabel,cvxpy-highs,cvxpy-clarabel")
+    ap.add_argument("--reps", type=int, default=3, help="consecutive MPC states per case (median of re-solves)")
+    ap.add_argument("--time-limit", type=float, default=120.0, help="solver time limit per solve, s")
+    ap.add_argument("--wall-limit", type=float, default=900.0, help="wall-clock limit per case, s")
+    ap.add_argument("--scaling", default="4x4:30,4x4:60,4x4:120,8x8:60,12x12:60",
+                    help="grid:horizon cases for the scaling table (route highs-ipm); '' for none")
+    ap.add_argument("--scaling-route", default="highs-ipm")
+    ap.add_argument("--no-naive", action="store_true", help="skip the rebuild-every-step route")
+    args = ap.parse_args(argv)
+
+    cases = [("route", (4, 4), args.horizon, r, False) for r in args.routes.split(",") if r]
+    if not args.no_naive:
+        cases.append(("naive rebuild", (4, 4), args.horizon, "cvxpy-highs", True))
+    for item in filter(None, args.scaling.split(",")):
+        g, h = item.split(":")
+        rows, cols = (int(v) for v in g.split("x"))
+        cases.append(("scaling", (rows, cols), int(h), args.scaling_route, False))
+
+    print(f"machine: {machine()}", flush=True)
+    table = []
+    for name, grid, H, route, naive in cases:
+        out = run_case(grid, H, route, args.reps, naive, args.time_limit, args.wall_limit)
+        row = _summary(name, grid, H, route, out)
+        table.append(row)
+        print("  " + "  ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    keys = []
+    for r in table:
+        keys += [k for k in r if k not in keys]
+    with open(Path(args.out) / "bench.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(table)
+    cols = ["case", "grid", "horizon", "route", "variables", "constraints", "nonzeros", "compile_s",
+            "first_solve_s", "setup_s", "solve_s", "command_s", "total_s", "objective", "peak_mb", "status"]
+    print()
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in table:
+        print("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
+    print(f"\nmachine: {machine()}; CSV: {Path(args.out) / 'bench.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
