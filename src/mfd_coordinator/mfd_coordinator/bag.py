@@ -5,7 +5,8 @@ recorder writes what a raw subscription hands it, the player publishes the
 same bytes again, and rclpy and rosbags serialise std_msgs/String
 identically, so a bag written here is what `ros2 bag record` would write, and
 `ros2 bag play` could play it.  The offered QoS of each topic is recorded the
-way rosbag2 records it (the publishers' profiles), for players to match them.
+way rosbag2 records it (the publishers' profiles as discovery reports them), for
+players to match them.
 
 Reading needs no ROS; only the QoS conversions import rclpy, lazily.
 """
@@ -79,28 +80,24 @@ def qos_from_rclpy(profile) -> Qos:
 
 
 def rclpy_profile(topic: str, offered: list[Qos]):
-    """QoS a player offers on `topic`: the recorded one when usable, else the suite's."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    """QoS a player offers on `topic`: the recorded reliability and durability.
+
+    DDS discovery does not carry history and depth, so a recorded profile has
+    them unknown (as in `ros2 bag record`); they come from the suite's QoS of
+    the topic, or keep-last 10 for other topics.
+    """
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from mfd_msgs_py import qos_profile
 
-    usable = [
-        q
-        for q in offered
-        if q.history == QosHistory.KEEP_LAST
-        and q.depth > 0
-        and q.reliability in (QosReliability.RELIABLE, QosReliability.BEST_EFFORT)
-        and q.durability in (QosDurability.VOLATILE, QosDurability.TRANSIENT_LOCAL)
-    ]
-    if not usable:
-        return qos_profile(topic) if topic in TOPIC_QOS else QoSProfile(depth=10)
-    q = usable[0]
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=q.depth,
-        reliability=ReliabilityPolicy(q.reliability.value),
-        durability=DurabilityPolicy(q.durability.value),
-    )
+    profile = qos_profile(topic) if topic in TOPIC_QOS else QoSProfile(depth=10)
+    for q in offered:
+        if q.reliability in (QosReliability.RELIABLE, QosReliability.BEST_EFFORT):
+            profile.reliability = ReliabilityPolicy(q.reliability.value)
+        if q.durability in (QosDurability.VOLATILE, QosDurability.TRANSIENT_LOCAL):
+            profile.durability = DurabilityPolicy(q.durability.value)
+        break  # the first publisher's profile: the suite has one publisher per topic
+    return profile
 
 
 # -- writing ------------------------------------------------------------------------

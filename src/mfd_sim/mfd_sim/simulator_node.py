@@ -169,7 +169,7 @@ class SimulatorNode(Node):
         self._phase = "done"
         self.destroy_timer(self._poll)
         s = self.session
-        self._pub[STATE_TOPIC].publish(to_ros(s.state_text()))  # the end state, for recorders
+        self._publish_inputs()  # the end state (and a forecast from it), for recorders
         results = self.results()
         if self.p.results_path:
             path = Path(self.p.results_path)

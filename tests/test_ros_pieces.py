@@ -1,0 +1,237 @@
+"""The ROS nodes' pure parts, without DDS: session, command holder, command service, bags, parameters."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mfd_coordinator.bag import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
+from mfd_coordinator.command_service import CommandService, status_text
+from mfd_coordinator.coordinator import Coordinator, StepStatus, run_closed_loop
+from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC, TOPIC_QOS, MessageError, decode_command, decode_forecast, decode_state
+from mfd_msgs_py.ros_node import Param, ParamError, coerce, help_text
+from mfd_sim.command import default_command
+from mfd_sim.command_holder import CommandHolder
+from mfd_sim.messages import command_text, dims_of, state_from_msg
+from mfd_sim.model import demand_series
+from mfd_sim.network import load_network
+from mfd_sim.session import SimSession
+from ros_harness import assert_records_equal, assert_states_equal
+
+NET = load_network()
+DIMS = dims_of(NET)
+H = 5
+
+
+def _cmd_text(cmd, k, until=None, status="optimal"):
+    return command_text(cmd, DIMS, valid_from_step=k, valid_until_step=k if until is None else until,
+                        strategy="proposed", horizon=H, status=status, objective=1.0, solve_time_s=0.01)
+
+
+# -- command holder ----------------------------------------------------------------
+def test_holder_applies_latest_valid_command_then_default():
+    h = CommandHolder(NET, DIMS)
+    assert h.command_for(0) is None
+    h.offer(_cmd_text(default_command(NET), 0, until=2))
+    h.offer(_cmd_text(default_command(NET), 1, until=1))
+    assert h.fresh_for(1) and not h.fresh_for(2)
+    assert h.command_for(1).msg.valid_from_step == 1  # the newer start wins
+    assert h.command_for(2).msg.valid_from_step == 0  # held until it expires
+    assert h.command_for(3) is None  # then the default
+
+
+def test_holder_refuses_commands_the_plant_cannot_apply():
+    h = CommandHolder(NET, DIMS)
+    bad = default_command(NET)
+    bad.exit[:] = 0.5  # group-0 outflow of destinations no longer sums to 1
+    with pytest.raises(ValueError, match="sum to"):
+        h.offer(_cmd_text(bad, 0))
+    with pytest.raises(MessageError, match="message: invalid JSON"):
+        h.offer("{not json")
+    with pytest.raises(MessageError, match="schema"):
+        h.offer(json.dumps({"schema": "mfd/state@1"}))
+    assert h.command_for(0) is None
+
+
+# -- the lock-step exchange, without ROS ---------------------------------------------
+def test_session_driven_by_messages_equals_the_closed_loop():
+    """Texts both ways, as over DDS: the trajectory is the ROS-free closed loop's, exactly."""
+    steps = 6
+    sc = NET.scenario()
+    ref = run_closed_loop(NET, sc, horizon=H, max_steps=steps)
+    sess = SimSession(NET, sc, max_steps=steps, forecast_steps=H)
+    coord = Coordinator(NET, horizon=H)
+    while not sess.done:
+        state = state_from_msg(decode_state(sess.state_text(), DIMS))
+        forecast = decode_forecast(sess.forecast_text(), DIMS).demand
+        cmd = coord.command(state, forecast)
+        sess.offer_command(_cmd_text(cmd, state.step))
+        assert sess.has_fresh_command()
+        assert sess.advance().source == "fresh"
+    assert_records_equal(sess.records, ref.records, atol=0.0)
+    assert_states_equal(sess.plant.state, ref.final_state, atol=0.0)
+
+
+def test_session_forecast_noise_is_seeded_and_off_by_default():
+    sc = NET.scenario()
+    exact = decode_forecast(SimSession(NET, sc, forecast_steps=7).forecast_text(), DIMS).demand
+    np.testing.assert_array_equal(exact, demand_series(NET, sc, 0, 7))
+    noisy = [decode_forecast(SimSession(NET, sc, forecast_steps=7, forecast_noise=0.2, seed=s).forecast_text(), DIMS).demand
+             for s in (1, 1, 2)]
+    np.testing.assert_array_equal(noisy[0], noisy[1])
+    assert not np.array_equal(noisy[0], noisy[2]) and not np.array_equal(noisy[0], exact)
+    assert (noisy[0] >= 0).all()
+
+
+def test_session_falls_back_to_default_and_counts_sources():
+    sess = SimSession(NET, NET.scenario(), max_steps=3)
+    sess.offer_command(_cmd_text(default_command(NET), 0, until=1))
+    assert [sess.advance().source for _ in range(3)] == ["fresh", "held", "default"]
+    assert sess.done and dict(sess.sources) == {"fresh": 1, "held": 1, "default": 1}
+
+
+# -- command service -------------------------------------------------------------------
+class _Log:
+    def __init__(self):
+        self.lines = []
+
+    def __call__(self, level, text):
+        self.lines.append((level, text))
+
+
+def _service(make=None, **kw):
+    made = []
+
+    def factory():
+        c = (make or (lambda: Coordinator(NET, horizon=H)))()
+        made.append(c)
+        return c
+
+    sent = []
+    svc = CommandService(NET, factory, sent.append, _Log(), **kw)
+    return svc, sent, made
+
+
+def _state_text(k=0):
+    sess = SimSession(NET, NET.scenario())
+    for _ in range(k):
+        sess.advance()
+    return sess.state_text(), sess.forecast_text()
+
+
+def test_service_answers_on_its_thread_with_the_validity_window():
+    svc, sent, _ = _service(hold_steps=3)
+    svc.start()
+    try:
+        state, forecast = _state_text(2)
+        svc.submit_forecast(forecast)
+        svc.submit_state(state)
+        end = time.monotonic() + 30
+        while not sent and time.monotonic() < end:
+            time.sleep(0.01)
+    finally:
+        svc.stop()
+    msg = decode_command(sent[0], DIMS)
+    assert (msg.valid_from_step, msg.valid_until_step, msg.status, msg.horizon) == (2, 4, "optimal", H)
+
+
+def test_service_waits_briefly_for_a_forecast_then_has_no_plan_to_send():
+    svc, sent, _ = _service(forecast_wait_s=0.2)
+    svc.start()
+    try:
+        svc.submit_state(_state_text(0)[0])
+        time.sleep(0.6)
+    finally:
+        svc.stop()
+    assert sent == []
+    assert any("no forecast" in t for _, t in svc.log.lines)
+
+
+def test_service_repeats_itself_restarts_and_keeps_the_last_plan():
+    svc, _, made = _service()
+    state0 = state_from_msg(decode_state(_state_text(0)[0], DIMS))
+    forecast = demand_series(NET, NET.scenario(), 0, 20)
+    first = svc.respond(state0, forecast)
+    assert svc.respond(state0, forecast) == first  # a repeated state gets the same answer
+    state1 = state0.copy()
+    state1.step = 1
+    assert decode_command(svc.respond(state1, None), DIMS).status == "held-plan: no fresh solve"
+    assert len(made) == 1
+    svc.respond(state0, forecast)  # the step went back: the simulator restarted
+    assert len(made) == 2
+
+
+def test_service_survives_a_coordinator_that_raises():
+    class Broken(Coordinator):
+        def command(self, state, forecast):
+            raise RuntimeError("boom")
+
+    svc, _, _ = _service(make=lambda: Broken(NET, horizon=H))
+    state = state_from_msg(decode_state(_state_text(0)[0], DIMS))
+    assert svc.respond(state, demand_series(NET, NET.scenario(), 0, H)) is None
+    assert any(level == "error" and "boom" in t for level, t in svc.log.lines)
+
+
+def test_service_refuses_invalid_input_with_the_reason():
+    svc, _, _ = _service()
+    state = json.loads(_state_text(0)[0])
+    state["n"][0][0][0] = -1.0
+    with pytest.raises(MessageError, match="^n: negative"):
+        svc.submit_state(json.dumps(state))
+    with pytest.raises(MessageError, match="network"):
+        svc.submit_forecast(json.dumps({**json.loads(_state_text(0)[1]), "network": "elsewhere"}))
+
+
+def test_status_text():
+    assert status_text(StepStatus(0, "solve", "optimal")) == "optimal"
+    assert status_text(StepStatus(0, "plan")) == "plan"
+    assert status_text(StepStatus(0, "default", "time limit")) == "default: time limit"
+
+
+# -- bags ----------------------------------------------------------------------------
+def test_string_cdr_is_what_rclpy_serialises():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import String
+
+    text = _state_text(1)[0]
+    assert string_to_cdr(text) == serialize_message(String(data=text))
+    assert deserialize_message(string_to_cdr("ä"), String).data == string_from_cdr(string_to_cdr("ä")) == "ä"
+
+
+def test_bag_round_trip_with_qos(tmp_path):
+    w = BagWriter(tmp_path / "bag")
+    w.add_topic(STATE_TOPIC, [qos_from_spec(TOPIC_QOS[STATE_TOPIC])])
+    w.write(STATE_TOPIC, 20, string_to_cdr("b"))
+    w.write(STATE_TOPIC, 10, string_to_cdr("a"))
+    w.write(COMMAND_TOPIC, 15, string_to_cdr("c"))  # connection added on first use, suite QoS
+    w.close()
+    w.close()
+    bag = read_bag(tmp_path / "bag")
+    assert [(m.topic, m.timestamp_ns, m.text) for m in bag.messages] == [
+        (STATE_TOPIC, 10, "a"), (COMMAND_TOPIC, 15, "c"), (STATE_TOPIC, 20, "b")]
+    assert bag.qos[STATE_TOPIC] == [qos_from_spec(TOPIC_QOS[STATE_TOPIC])]
+    assert bag.qos[COMMAND_TOPIC][0].durability.name == "TRANSIENT_LOCAL"
+    assert "storage_identifier: mcap" in (tmp_path / "bag" / "metadata.yaml").read_text()
+    with pytest.raises(Exception, match="exists"):
+        BagWriter(tmp_path / "bag")
+
+
+# -- parameters ------------------------------------------------------------------------
+def test_param_coercion_and_help():
+    assert coerce(Param("x", 1.0, ""), 2) == 2.0
+    with pytest.raises(ParamError, match="'x': expected float"):
+        coerce(Param("x", 1.0, ""), "2")
+    with pytest.raises(ParamError, match="expected int"):
+        coerce(Param("n", 1, ""), True)
+    with pytest.raises(ParamError, match="not one of a, b"):
+        coerce(Param("m", "a", "", ("a", "b")), "c")
+    assert coerce(Param("t", ["/a"], ""), ("/b",)) == ["/b"]
+    text = help_text("prog", "does things", [Param("x", 1.0, "the x")])
+    assert "x (float, default 1.0)" in text and "the x" in text
+
+
+def test_threads_left_behind():
+    """The services above stopped their workers (a leak would slow every later test)."""
+    assert not [t for t in threading.enumerate() if t.name == "coordinator-solve" and t.is_alive()]
