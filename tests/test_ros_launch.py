@@ -1,0 +1,87 @@
+"""The shipped launch file, against stand-ins for `launch` and `launch_ros` (not installable from PyPI).
+
+The stand-ins record what the file builds, so the test checks the nodes it
+starts (package, executable, name, parameters) and that the end of the
+simulator ends the launch; it cannot check ROS's launch machinery itself.
+"""
+
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+LAUNCH_FILE = Path(__file__).resolve().parents[1] / "src/mfd_coordinator/launch/mfd_suite.launch.py"
+
+
+class _Recorded:
+    def __init__(self, *args, **kwargs):
+        self.args, self.kwargs = args, kwargs
+
+
+def _stub_modules(values: dict) -> dict:
+    class LaunchConfiguration(_Recorded):
+        def perform(self, context):
+            return context[self.args[0]]
+
+    mods = {name: types.ModuleType(name) for name in (
+        "launch", "launch.actions", "launch.event_handlers", "launch.events", "launch.substitutions",
+        "launch_ros", "launch_ros.actions")}
+    mods["launch"].LaunchDescription = _Recorded
+    for name in ("DeclareLaunchArgument", "EmitEvent", "OpaqueFunction", "RegisterEventHandler"):
+        setattr(mods["launch.actions"], name, type(name, (_Recorded,), {}))
+    mods["launch.event_handlers"].OnProcessExit = type("OnProcessExit", (_Recorded,), {})
+    mods["launch.events"].Shutdown = type("Shutdown", (_Recorded,), {})
+    mods["launch.substitutions"].LaunchConfiguration = LaunchConfiguration
+    mods["launch_ros.actions"].Node = type("Node", (_Recorded,), {})
+    return mods
+
+
+def _actions(monkeypatch, **context):
+    for name, mod in _stub_modules(context).items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    spec = importlib.util.spec_from_file_location("mfd_suite_launch", LAUNCH_FILE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    desc = module.generate_launch_description()
+    (entities,) = desc.args
+    declared = {e.args[0]: e.kwargs["default_value"] for e in entities if type(e).__name__ == "DeclareLaunchArgument"}
+    opaque = next(e for e in entities if type(e).__name__ == "OpaqueFunction")
+    return declared, opaque.kwargs["function"]({**declared, **context})
+
+
+def _nodes(actions):
+    return {a.kwargs["name"]: a.kwargs for a in actions if type(a).__name__ == "Node"}
+
+
+def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
+    declared, actions = _actions(monkeypatch, params_file="/p.yaml", bag_path="/bags/run1")
+    assert declared == {"params_file": "", "record": "true", "bag_path": ""}
+    nodes = _nodes(actions)
+    assert {n: (k["package"], k["executable"]) for n, k in nodes.items()} == {
+        "recorder": ("mfd_coordinator", "recorder"),
+        "coordinator": ("mfd_coordinator", "coordinator"),
+        "simulator": ("mfd_sim", "simulator"),
+    }
+    assert nodes["coordinator"]["parameters"] == ["/p.yaml"]
+    assert nodes["simulator"]["parameters"] == ["/p.yaml", {"min_state_subscribers": 2, "min_metrics_subscribers": 1}]
+    assert nodes["recorder"]["parameters"] == ["/p.yaml", {"bag_path": "/bags/run1"}]
+    (handler,) = [a for a in actions if type(a).__name__ == "RegisterEventHandler"]
+    on_exit = handler.args[0].kwargs
+    assert on_exit["target_action"].kwargs["name"] == "simulator"
+    assert type(on_exit["on_exit"][0].kwargs["event"]).__name__ == "Shutdown"
+
+
+@pytest.mark.parametrize("record", ["false", "False", "0"])
+def test_launch_without_recorder_or_params_file(monkeypatch, record):
+    _, actions = _actions(monkeypatch, record=record)
+    nodes = _nodes(actions)
+    assert set(nodes) == {"coordinator", "simulator"}
+    assert nodes["coordinator"]["parameters"] == []
+    assert nodes["simulator"]["parameters"] == [{"min_state_subscribers": 1, "min_metrics_subscribers": 0}]
+
+
+def test_installed_as_data():
+    setup = (LAUNCH_FILE.parents[1] / "setup.py").read_text()
+    assert '"/launch", glob("launch/*.launch.py")' in setup

@@ -1,0 +1,112 @@
+"""The nodes as separate processes over DDS: mfd-suite end to end, the replay CLI on its bag, Ctrl-C."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mfd_coordinator.bag import read_bag
+from mfd_coordinator.bag_eval import decode_run
+from mfd_coordinator.coordinator import run_closed_loop
+from mfd_sim.messages import dims_of
+from mfd_sim.network import load_network
+from ros_harness import fresh_domain_id, ros_env
+
+NET = load_network()
+H, N = 5, 6
+PY = sys.executable
+
+
+def _suite_argv(out, *extra):
+    return [PY, "-m", "mfd_coordinator.suite", "--horizon", str(H), "--out", str(out),
+            "--domain-id", str(fresh_domain_id()), *extra]
+
+
+@pytest.fixture(scope="module")
+def suite_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("suite")
+    p = subprocess.run(_suite_argv(out, "--steps", str(N), "--json", "--timeout", "120"),
+                       capture_output=True, text=True, timeout=180, env=ros_env(0))
+    return p, out
+
+
+def test_suite_runs_three_processes_and_records_the_run(suite_run):
+    p, out = suite_run
+    assert p.returncode == 0, p.stderr[-3000:]
+    summary = json.loads(p.stdout)
+    res = summary["results"]
+    assert res["steps"] == N and res["command_sources"] == {"fresh": N} and res["lockstep_timeouts"] == 0
+    for name in ("[recorder]", "[coordinator]", "[simulator]"):
+        assert name in p.stderr  # each process's output, prefixed
+    assert summary["bag"]["topics"]["/mfd/metrics"] == N and summary["bag"]["invalid"] == 0
+    for key, value in res["metrics"].items():
+        assert summary["metrics_from_bag"][key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
+    assert (out / "summary.json").exists() and (out / "results.json").exists()
+
+
+def test_suite_trajectory_equals_the_closed_loop(suite_run):
+    _, out = suite_run
+    ref = run_closed_loop(NET, NET.scenario(), horizon=H, max_steps=N)
+    run = decode_run(read_bag(out / "bag"), dims_of(NET))
+    for k, rec in enumerate(ref.records):
+        got = run.metrics[k]
+        np.testing.assert_allclose(got.density, rec.density, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got.queue, rec.queue, rtol=0, atol=1e-9)
+        assert abs(got.in_buffers - rec.in_buffers) <= 1e-9 and abs(got.exited - rec.exited) <= 1e-9
+    final = run.states[N]
+    np.testing.assert_allclose(final.n, ref.final_state.n, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(final.buffer, ref.final_state.buffer, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(final.release, ref.final_state.release, rtol=0, atol=1e-9)
+
+
+def test_replay_cli_reevaluates_the_bag(suite_run):
+    _, out = suite_run
+    bag = str(out / "bag")
+    m = subprocess.run([PY, "-m", "mfd_coordinator.replay", "metrics", bag, "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert m.returncode == 0, m.stderr
+    recorded = json.loads((out / "results.json").read_text())["metrics"]
+    assert json.loads(m.stdout)["avg_total_min"] == pytest.approx(recorded["avg_total_min"], rel=1e-12)
+    c = subprocess.run([PY, "-m", "mfd_coordinator.replay", "coordinator", bag, "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert c.returncode == 0, c.stdout + c.stderr
+    cmp = json.loads(c.stdout)
+    assert cmp["compared"] == N + 1 and cmp["max_abs_diff"] == 0.0 and cmp["differing_steps"] == []
+    bad = subprocess.run([PY, "-m", "mfd_coordinator.replay", "metrics", str(out / "nothing")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.startswith("replay: ")
+
+
+def test_ctrl_c_stops_the_suite_cleanly_and_keeps_the_bag(tmp_path):
+    """SIGINT mid-run: the children stop in order, the bag is finalised, the summary says what was run."""
+    out = tmp_path / "run"
+    p = subprocess.Popen(_suite_argv(out, "--steps", "300", "--timeout", "120"), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=ros_env(0))
+    try:
+        end = time.monotonic() + 60
+        for line in p.stderr:  # the simulator's progress lines come every 10 steps
+            if "[simulator]" in line and "step 10:" in line or time.monotonic() > end:
+                break
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr[-3000:]
+    assert (out / "bag" / "metadata.yaml").exists()
+    bag = read_bag(out / "bag")
+    assert bag.topic_counts()["/mfd/metrics"] >= 10
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["results"] is None  # the run did not end by itself
+    assert "mfd-suite results" in stdout
+
+
+def test_suite_refuses_a_bad_network_file(tmp_path):
+    bad = tmp_path / "net.yaml"
+    bad.write_text("name: x\n")
+    p = subprocess.run(_suite_argv(tmp_path / "o", "--config", str(bad)), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.startswith("mfd-suite: ")
