@@ -235,3 +235,18 @@ def test_param_coercion_and_help():
 def test_threads_left_behind():
     """The services above stopped their workers (a leak would slow every later test)."""
     assert not [t for t in threading.enumerate() if t.name == "coordinator-solve" and t.is_alive()]
+
+
+def test_docs_list_every_parameter():
+    """docs/ros.md documents each node's parameters; a new parameter must be added there too."""
+    from pathlib import Path
+
+    from mfd_coordinator.coordinator_node import PARAMS as COORD
+    from mfd_coordinator.recorder_node import PARAMS as REC
+    from mfd_sim.simulator_node import PARAMS as SIM
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "ros.md").read_text()
+    for node, params in (("simulator", SIM), ("coordinator", COORD), ("recorder", REC)):
+        section = doc.split(f"#### `{node}`", 1)[1].split("####", 1)[0]
+        for p in params:
+            assert f"| `{p.name}` |" in section, (node, p.name)
