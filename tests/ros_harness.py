@@ -36,8 +36,9 @@ class RosHarness:
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         self.context = Context()
+        self.domain_id = fresh_domain_id()
         # no signal handlers: pytest keeps its own Ctrl-C
-        rclpy.init(context=self.context, domain_id=fresh_domain_id(), signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes = []
 

@@ -81,6 +81,29 @@ def test_replay_cli_reevaluates_the_bag(suite_run):
     assert bad.returncode == 2 and bad.stderr.startswith("replay: ")
 
 
+def test_replay_play_republishes_the_bag_to_another_process(suite_run):
+    """`replay play` as its own process, at full speed: a subscriber here receives every recorded command."""
+    from std_msgs.msg import String
+
+    from ros_harness import RosHarness
+
+    _, out = suite_run
+    want = [m.text for m in read_bag(out / "bag", {"/mfd/command"}).messages]
+    ros = RosHarness()
+    try:
+        got = []
+        ros.node("listener").create_subscription(String, "/mfd/command", lambda m: got.append(m.data), 100)
+        p = subprocess.Popen([PY, "-m", "mfd_coordinator.replay", "play", str(out / "bag"), "--rate", "0",
+                              "--topics", "/mfd/command", "--wait-subscribers", "1"],
+                             env=ros_env(ros.domain_id), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        ros.spin_until(lambda: len(got) >= len(want) or p.poll() is not None and p.returncode != 0, 30.0)
+        _, err = p.communicate(timeout=30)
+    finally:
+        ros.close()
+    assert p.returncode == 0, err
+    assert got == want and f"played {len(want)} of {len(want)} messages" in err
+
+
 def test_ctrl_c_stops_the_suite_cleanly_and_keeps_the_bag(tmp_path):
     """SIGINT mid-run: the children stop in order, the bag is finalised, the summary says what was run."""
     out = tmp_path / "run"

@@ -79,18 +79,24 @@ def qos_from_rclpy(profile) -> Qos:
     )
 
 
+PLAY_DEPTH = 100
+
+
 def rclpy_profile(topic: str, offered: list[Qos]):
     """QoS a player offers on `topic`: the recorded reliability and durability.
 
     DDS discovery does not carry history and depth, so a recorded profile has
-    them unknown (as in `ros2 bag record`); they come from the suite's QoS of
-    the topic, or keep-last 10 for other topics.
+    them unknown (as in `ros2 bag record`).  The player keeps the last
+    `PLAY_DEPTH`: a fast replay publishes bursts, and a depth-1 writer (the
+    command and forecast topics) would overwrite a sample before a reader in
+    another process has taken it.
     """
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from mfd_msgs_py import qos_profile
 
-    profile = qos_profile(topic) if topic in TOPIC_QOS else QoSProfile(depth=10)
+    profile = qos_profile(topic) if topic in TOPIC_QOS else QoSProfile(depth=PLAY_DEPTH)
+    profile.depth = max(profile.depth, PLAY_DEPTH)
     for q in offered:
         if q.reliability in (QosReliability.RELIABLE, QosReliability.BEST_EFFORT):
             profile.reliability = ReliabilityPolicy(q.reliability.value)
