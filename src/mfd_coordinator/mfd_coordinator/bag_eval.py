@@ -36,7 +36,7 @@ from mfd_sim.metrics import RunMetrics, summarise
 from mfd_sim.network import Network
 
 from .bag import Bag
-from .command_service import status_text
+from .command_service import covering_forecast, status_text
 from .coordinator import Coordinator
 from .solvers import SolverSettings
 
@@ -141,15 +141,6 @@ class CommandComparison:
         }
 
 
-def _forecast_for(run: RecordedRun, step: int):
-    """The newest recorded forecast covering `step`, from `step` on (as the node picks it)."""
-    covering = [f for f in run.forecasts if f.start_step <= step < f.start_step + f.demand.shape[0]]
-    if not covering:
-        return None
-    f = max(covering, key=lambda f: f.start_step)
-    return f.demand[step - f.start_step :]
-
-
 def rerun_coordinator(
     net: Network,
     run: RecordedRun,
@@ -171,7 +162,7 @@ def rerun_coordinator(
     coord = Coordinator(net, strategy, horizon, control_period, solver)
     out = CommandComparison()
     for k in sorted(run.states):
-        forecast = _forecast_for(run, k)
+        forecast = covering_forecast(((f.start_step, f.demand) for f in run.forecasts), k)  # as the node picks it
         if forecast is None:
             out.no_forecast.append(k)
             continue

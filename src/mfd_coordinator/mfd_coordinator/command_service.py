@@ -24,7 +24,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -50,6 +50,15 @@ def status_text(st: StepStatus | None) -> str:
     if st.source == "plan":
         return "plan"  # a later step of the current plan (control_period > 1)
     return f"{st.source}: {st.solver_status}" if st.solver_status else st.source
+
+
+def covering_forecast(forecasts: Iterable[tuple[int, np.ndarray]], step: int) -> np.ndarray | None:
+    """Demand from `step` on, from the newest (start_step, demand) forecast that covers it."""
+    covering = [(s, d) for s, d in forecasts if s <= step < s + d.shape[0]]
+    if not covering:
+        return None
+    start, demand = max(covering, key=lambda sd: sd[0])
+    return demand[step - start :]
 
 
 class CommandService:
@@ -103,11 +112,7 @@ class CommandService:
         return msg.start_step
 
     def _forecast_for(self, step: int) -> np.ndarray | None:
-        covering = [(s, d) for s, d in self._forecasts if s <= step < s + d.shape[0]]
-        if not covering:
-            return None
-        start, demand = max(covering, key=lambda sd: sd[0])
-        return demand[step - start :]
+        return covering_forecast(self._forecasts, step)
 
     # -- answering ------------------------------------------------------------------
     def respond(self, state: PlantState, forecast: np.ndarray | None) -> str | None:
