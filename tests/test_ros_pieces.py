@@ -228,6 +228,12 @@ def test_param_coercion_and_help():
     with pytest.raises(ParamError, match="not one of a, b"):
         coerce(Param("m", "a", "", ("a", "b")), "c")
     assert coerce(Param("t", ["/a"], ""), ("/b",)) == ["/b"]
+    assert coerce(Param("k", 1, "", minimum=0), 0) == 0
+    with pytest.raises(ParamError, match="'k': must be >= 1, got -2"):
+        coerce(Param("k", 1, "", minimum=1), -2)
+    for bad in (0.0, float("nan")):
+        with pytest.raises(ParamError, match="must be > 0"):
+            coerce(Param("rate", 1.0, "", minimum=0, above=True), bad)
     text = help_text("prog", "does things", [Param("x", 1.0, "the x")])
     assert "x (float, default 1.0)" in text and "the x" in text
 

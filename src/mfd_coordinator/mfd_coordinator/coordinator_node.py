@@ -31,13 +31,14 @@ STRATEGIES = ("proposed", "wdm", "nc", "sp")
 PARAMS = (
     Param("network_config", "", "network YAML file (the simulator's); empty: the packaged Manhattan grid"),
     Param("strategy", "proposed", "control strategy (MODEL.md section 5)", STRATEGIES),
-    Param("horizon", 60, "prediction horizon H in steps"),
-    Param("control_period", 1, "re-solve every this many steps, executing the plan in between"),
+    Param("horizon", 60, "prediction horizon H in steps", minimum=1),
+    Param("control_period", 1, "re-solve every this many steps, executing the plan in between", minimum=1),
     Param("solver_route", "highs", "LP solver route", ROUTES),
-    Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept"),
-    Param("solver_threads", 1, "solver threads"),
-    Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)"),
-    Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step"),
+    Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept", minimum=0, above=True),
+    Param("solver_threads", 1, "solver threads", minimum=1),
+    Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)",
+          minimum=1),
+    Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step", minimum=0),
 )
 
 LOG_LEVELS = ("debug", "info", "warning", "error")

@@ -22,6 +22,8 @@ class Param:
     default: Any
     description: str
     choices: tuple = ()
+    minimum: float | None = None  # numbers: the smallest allowed value
+    above: bool = False  # the value must be strictly above `minimum` (a period, a rate)
 
 
 class ParamError(ValueError):
@@ -55,6 +57,12 @@ def coerce(param: Param, value):
         raise ParamError(f"parameter {param.name!r}: expected {_type_name(param.default)}, got {value!r}")
     if param.choices and value not in param.choices:
         raise ParamError(f"parameter {param.name!r}: {value!r} is not one of {', '.join(map(str, param.choices))}")
+    if param.minimum is not None:
+        # written as "not ok" so that NaN, which compares false with anything, is refused
+        ok = value > param.minimum if param.above else value >= param.minimum
+        if not ok:
+            bound = f"> {param.minimum:g}" if param.above else f">= {param.minimum:g}"
+            raise ParamError(f"parameter {param.name!r}: must be {bound}, got {value!r}")
     return value
 
 
@@ -98,6 +106,8 @@ def help_text(prog: str, description: str, params: Sequence[Param]) -> str:
     ]
     for p in params:
         choices = f", one of {'/'.join(map(str, p.choices))}" if p.choices else ""
+        if p.minimum is not None:
+            choices += f", {'>' if p.above else '>='} {p.minimum:g}"
         lines.append(f"  {p.name} ({_type_name(p.default)}, default {p.default!r}{choices})")
         lines.append(f"      {p.description}")
     return "\n".join(lines)

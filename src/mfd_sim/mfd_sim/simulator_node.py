@@ -39,22 +39,25 @@ DESCRIPTION = (
 PARAMS = (
     Param("network_config", "", "network YAML file; empty: the packaged 16-region Manhattan grid"),
     Param("scenario", "", "demand scenario of the network file; empty: its default_scenario"),
-    Param("seed", 0, "seed of the forecast error (forecast_noise); the plant itself is deterministic"),
+    Param("seed", 0, "seed of the forecast error (forecast_noise); the plant itself is deterministic", minimum=0),
     Param("mode", "lockstep", "lockstep: step when the command for the step arrived (or timeout); "
           "timer: step every T_s / real_time_factor of wall time", ("lockstep", "timer")),
-    Param("real_time_factor", 60.0, "timer mode: simulated seconds per wall-clock second"),
+    Param("real_time_factor", 60.0, "timer mode: simulated seconds per wall-clock second", minimum=0, above=True),
     Param("lockstep_timeout_s", 60.0, "lockstep mode: wall seconds to wait for a step's command before "
-          "stepping with the held or default command"),
-    Param("max_steps", 0, "stop after this many steps; 0: until every vehicle has exited (max_run_min)"),
-    Param("forecast_steps", 60, "length of the published demand forecast; keep it >= the coordinator's horizon"),
-    Param("forecast_noise", 0.0, "relative standard deviation of the forecast error; 0: exact forecast"),
+          "stepping with the held or default command", minimum=0, above=True),
+    Param("max_steps", 0, "stop after this many steps; 0: until every vehicle has exited (max_run_min)", minimum=0),
+    Param("forecast_steps", 60, "length of the published demand forecast; keep it >= the coordinator's horizon",
+          minimum=1),
+    Param("forecast_noise", 0.0, "relative standard deviation of the forecast error; 0: exact forecast", minimum=0),
     Param("min_state_subscribers", 1, "before step 0, wait until this many subscribers (coordinator, "
-          "recorder) match /mfd/state; 0: start at once"),
-    Param("min_metrics_subscribers", 0, "before step 0, wait until this many subscribers match /mfd/metrics"),
-    Param("startup_timeout_s", 30.0, "longest wait for those subscribers; then start anyway, with a warning"),
+          "recorder) match /mfd/state; 0: start at once", minimum=0),
+    Param("min_metrics_subscribers", 0, "before step 0, wait until this many subscribers match /mfd/metrics",
+          minimum=0),
+    Param("startup_timeout_s", 30.0, "longest wait for those subscribers; then start anyway, with a warning",
+          minimum=0),
     Param("exit_on_done", True, "end the process when the run is over"),
     Param("results_path", "", "write the run's metrics and step counts as JSON here; empty: do not"),
-    Param("log_every", 10, "log progress every this many steps; 0: never"),
+    Param("log_every", 10, "log progress every this many steps; 0: never", minimum=0),
 )
 
 POLL_S = 0.02  # lock-step poll period: the timeout and start-up checks only
@@ -64,9 +67,6 @@ class SimulatorNode(Node):
     def __init__(self, context=None, **params):
         super().__init__("simulator", context=context, parameter_overrides=overrides(PARAMS, params))
         self.p = p = declare_params(self, PARAMS)
-        for name in ("real_time_factor", "lockstep_timeout_s", "startup_timeout_s"):
-            if not getattr(p, name) > 0:
-                raise ValueError(f"parameter {name!r}: must be positive, got {getattr(p, name)!r}")
         net = load_network(p.network_config or None)
         self.session = SimSession(
             net, net.scenario(p.scenario or None), p.max_steps, p.forecast_steps, p.forecast_noise, p.seed
