@@ -47,6 +47,12 @@ class ProblemSettings:
     # pointless back-and-forth moves. Small against the one vehicle-step that a
     # step in the network costs.
     transfer_cost: float = 1e-3
+    # An EV due to leave its charger whose region has no room stays connected one
+    # more step (the plant's rule, MODEL.md section 6 / plant step 5a). In the LP
+    # such a held release costs this many vehicle-steps per step: a last resort
+    # that keeps the problem feasible from any measured state (a region near jam
+    # density with known releases due would otherwise make it infeasible).
+    held_release_weight: float = 1e4
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -152,12 +158,14 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         # the queue (w^q <= Q(k)) exists iff connect <= Q(k) + arrivals, which is
         # Q(k+1) >= 0; one variable and no extra rows instead of two of each.
         "connect": cp.Variable((H, V), name="connect"),
+        # EVs due to leave a charger at step k that stay connected (no room in the region)
+        "held": cp.Variable((H, V), name="held"),
     }
     # Bounds as explicit constraints (not `nonneg=True`), so the compiled problem
     # keeps the variables' ids and a solution can be mapped back without cvxpy.
     nonneg = [var >= 0 for var in v.values()]
     n, buf, que, chg = v["n"], v["buffer"], v["queue"], v["chargers"]
-    adm, x, ex, ch, conn = (v[k] for k in ("admit", "transfer", "exit", "to_station", "connect"))
+    adm, x, ex, ch, conn, held = (v[k] for k in ("admit", "transfer", "exit", "to_station", "connect", "held"))
 
     def at_start(state, init):
         """State at the start of steps 0..H-1: the initial value, then steps 1..H-1."""
@@ -170,7 +178,11 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     que_at = at_start(que, p["queue0"])
     chg_at = at_start(chg, p["chargers0"])
     shift = _shift_matrix(H, taus)
-    released = p["release"] + cp.reshape(shift @ cp.vec(conn, order="C"), (H, V), order="C")
+    due = p["release"] + cp.reshape(shift @ cp.vec(conn, order="C"), (H, V), order="C")
+    # held at step k are due again at step k+1 (the plant puts them in release slot 0,
+    # so the measured state already contains the ones held before step 0)
+    held_before = cp.reshape(_shift_matrix(H, np.ones(V, dtype=int)) @ cp.vec(held, order="C"), (H, V), order="C")
+    released = due + held_before - held
 
     T = lambda a: a.T.tocsr()  # noqa: E731  (sparse transpose for right-multiplication)
     out = x @ T(lay.edge_out) + ch @ T(lay.ev_to_layer) + ex @ T(lay.exit_to_layer)
@@ -208,6 +220,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         que @ T(lay.ev_region) <= np.broadcast_to(net.queue, (H, R)),
         chg == chg_at + conn @ T(lay.ev_region) - released @ T(lay.ev_region),
         chg <= np.broadcast_to(net.chargers, (H, R)),
+        released >= 0,
         # jam density (implied by the MFD bound for steps before H; explicit for the last)
         n @ T(lay.layer_region) <= np.broadcast_to(jam, (H, R)),
     ]
@@ -220,7 +233,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     in_system = cp.sum(n) + cp.sum(buf) + cp.sum(que) + cp.sum(chg)
     ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
     unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
-    objective = in_system + settings.transfer_cost * cp.sum(x)
+    objective = in_system + settings.transfer_cost * cp.sum(x) + settings.held_release_weight * cp.sum(held)
     if settings.strategy == "wdm":
         objective = objective + settings.wdm_buffer_weight * cp.sum(buf)
     if settings.fulfilment == "hard":
