@@ -90,6 +90,7 @@ def check_plan(
     unfulfilled_weight: float | None = None,
     wdm_buffer_weight: float = 1000.0,
     transfer_cost: float = 0.0,
+    held_release_weight: float = 1e4,
     rtol: float = 1e-6,
 ) -> Report:
     """Check an LP solution against MODEL.md; returns a `Report` (see `.failures`).
@@ -114,6 +115,9 @@ def check_plan(
     ch = values["to_station"].reshape(H, R, D, V1)
     conn = values["connect"].reshape(H, R, D, V1)
     chg = values["chargers"].reshape(H, R)
+    # EVs due to leave a charger that stay connected because their region has no room
+    # (the plant's rule, MODEL.md section 6); due again one step later
+    held = values["held"].reshape(H, R, D, V1) if "held" in values else np.zeros((H, R, D, V1))
 
     n0 = np.asarray(params.n0, float).reshape(R, D, G)
     b0 = np.asarray(params.buffer0, float).reshape(O, D, G)
@@ -134,7 +138,8 @@ def check_plan(
 
     # -- non-negativity of every flow and state
     for name, a in (("n", n), ("buffer", buf), ("admit", adm), ("transfer", x), ("exit", ex),
-                    ("queue", que), ("to_station", ch), ("connect", conn), ("chargers", chg)):
+                    ("queue", que), ("to_station", ch), ("connect", conn), ("chargers", chg),
+                    ("held", held)):
         rep.add(f"nonneg {name}", -a)
 
     # -- outflow of every layer: transfers out + station entries + exit
@@ -167,11 +172,13 @@ def check_plan(
     rep.add("admit <= available", adm - (buf_at + dem))
 
     # -- EV releases: known schedule plus connections exactly tau_l steps earlier
-    released = rel_known.copy()
+    due = rel_known.copy()
     for l in range(1, G):
         tau = int(net.charging_steps[l])
         if tau < H:
-            released[tau:, :, :, l - 1] += conn[: H - tau, :, :, l - 1]
+            due[tau:, :, :, l - 1] += conn[: H - tau, :, :, l - 1]
+    released = due + start(held, np.zeros_like(held[0])) - held
+    rep.add("nonneg released", -released)
 
     # -- regional vehicle balance (eq. density_dyna, in vehicles)
     inflow = np.zeros((H, R, D, G))
@@ -196,6 +203,9 @@ def check_plan(
 
     # -- jam density
     rep.add("jam density", n.sum(axis=(2, 3)) / L - net.rho_j)
+    # a release is held only when the region is full after the step
+    rep.add("held release while the region has room",
+            np.minimum(held.sum(axis=(2, 3)), net.rho_j * L - n.sum(axis=(2, 3))))
 
     # -- charging fulfilment (eq. C_fulfillment)
     unfulfilled = float(params.unfulfilled0) + float(dem[..., 1:].sum()) - float(conn.sum())
@@ -223,7 +233,7 @@ def check_plan(
     # -- objective: J = sum over the horizon of the vehicles in the system, plus the
     # documented extra terms
     J = float(n.sum() + buf.sum() + que.sum() + chg.sum())
-    J += transfer_cost * float(x.sum())
+    J += transfer_cost * float(x.sum()) + held_release_weight * float(held.sum())
     if strategy == "wdm":
         J += wdm_buffer_weight * float(buf.sum())
     if fulfilment == "penalty":

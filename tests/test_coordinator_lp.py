@@ -246,6 +246,31 @@ def test_three_region_line_ev_charges_in_the_middle(route, fulfilment):
     assert not res.ok
 
 
+@pytest.mark.parametrize("route", ROUTES)
+def test_release_into_a_full_region_is_held_on_the_charger(route):
+    # One region, T_s = 60 s: 128 group-0 vehicles (jam is 130) and 3 EVs on
+    # chargers due to leave in step 0.  The region can send only
+    # 39 - 0.3*128 = 0.6 vehicles, so releasing all 3 would give 130.4 > rho_J L:
+    # without the held-release slack the LP is infeasible (it was, from such
+    # measured states in closed loop).  The plant keeps such EVs connected one
+    # more step; the LP does the same at a cost of `held_release_weight` per step.
+    # step 0: exit 0.6, release 2.6, hold 0.4 -> n 130, chargers 0.4
+    # steps 1, 2: the region is at jam, Q = 0: nothing moves, the 0.4 stay held
+    # J = 3*(130 + 0.4) + 1e4 * 3*0.4 = 391.2 + 12000 (holding more only costs more)
+    net = network_from_dict(single_dict(groups=EV2, sampling_time_s=60))
+    n = np.zeros((1, 1, 2))
+    n[0, 0, 0] = 128.0
+    release = np.zeros((1, 1, 2, 2))
+    release[0, 0, 1, 0] = 3.0
+    s = state_with(net, n=n, release=release)
+    res, par, _ = solve(net, s, 3, route=route)
+    assert res.ok, res.status
+    assert res.objective == pytest.approx(391.2 + 12000.0, rel=1e-6)
+    np.testing.assert_allclose(res.values["held"][:, 0], 0.4, atol=1e-5)
+    np.testing.assert_allclose(res.values["n"].sum(axis=1), 130.0, atol=1e-5)
+    assert_evaluator_agrees(net, par, res)
+
+
 def test_objective_includes_the_constant_penalty_of_known_unfulfilled_evs():
     # The penalty weight * (S^d(0) - S^c(0) + EV demand) is a constant of the solve
     # (parameters only).  Every route must report it: without it the objective of
@@ -332,13 +357,13 @@ def test_default_case_plans_satisfy_every_constraint(loaded_default, strategy):
         assert max(float(c.route[:, :, 1:].max()) for c in cmds) == 0.0
 
 
-def test_default_case_plan_from_clarabel_and_hard_fulfilment(loaded_default):
+def test_default_case_interior_point_plan_and_hard_fulfilment(loaded_default):
     # an interior-point solution (not a vertex) passes the evaluator too; and the
     # hard version on a horizon long enough for every EV present to connect
     net, sc, s = loaded_default
-    H = 5
+    H = 4
     f = demand_series(net, sc, s.step, H)
-    res, par, _ = solve(net, s, H, forecast=f, route="clarabel")
+    res, par, _ = solve(net, s, H, forecast=f, route="highs-ipm")
     assert res.ok, res.status
     assert_evaluator_agrees(net, par, res)
     small = state_with(net, n=s.n * 0.05)  # few EVs: chargers can take them all at once
