@@ -224,11 +224,19 @@ def check_plan(
         rep.add("sp: flow off the shortest-path next hop", np.abs(x * off_path[None, :, :, None]))
     elif strategy == "wdm":
         # no holding: a vehicle stays buffered only if the origin cannot take more
-        # (entry capacity binding, or the origin at jam density after the step)
-        held = buf.sum(axis=(2, 3))  # (H, O)
+        # (entry capacity binding, or the origin at jam density after the step).
+        # Checked where the origin stays uncongested (rho <= rho_c after the step):
+        # on the congested branch a linear penalty can make holding a little now
+        # cheaper in buffered vehicle-steps (each vehicle admitted lowers the
+        # origin's outflow and next step's entry capacity), so the LP may hold
+        # there by choice; the plant admits all it can anyway (wdm commands admit all).
+        waiting = buf.sum(axis=(2, 3))  # (H, O)
         slack_entry = cap_o - adm.sum(axis=(2, 3))
-        slack_jam = net.rho_j[o] * L[o] - n[:, o].sum(axis=(2, 3))
-        rep.add("wdm: held while the origin can receive", np.minimum(held, np.minimum(slack_entry, slack_jam)))
+        n_o = n[:, o].sum(axis=(2, 3))
+        slack_jam = net.rho_j[o] * L[o] - n_o
+        free = n_o <= net.rho_c[o] * L[o]
+        rep.add("wdm: held while the origin can receive",
+                np.where(free, np.minimum(waiting, np.minimum(slack_entry, slack_jam)), 0.0))
 
     # -- objective: J = sum over the horizon of the vehicles in the system, plus the
     # documented extra terms

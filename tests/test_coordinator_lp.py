@@ -427,7 +427,7 @@ def test_commands_of_an_empty_network_are_the_default_command():
             np.testing.assert_array_equal(a, b)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
     zero_frac=st.floats(0.0, 1.0),
@@ -462,3 +462,61 @@ def _grid_problem(net, H):
     if key not in _PROBLEMS:
         _PROBLEMS[key] = build_problem(net, ProblemSettings(horizon=H))
     return _PROBLEMS[key]
+
+
+# ------------------------------------------------------------------ random states (property)
+
+_RANDOM_NETS = {
+    "line3": lambda: network_from_dict(line_dict(3, groups=EV2, sampling_time_s=60, destinations=[1, 3],
+                                                 region={"chargers": 4.0, "queue": 2.0})),
+    "grid2": lambda: uncongested_grid(groups=EV2, region={"chargers": 3.0, "queue": 1.0}),
+}
+_RANDOM_CACHE: dict = {}
+
+
+def _random_problem(name, strategy, H):
+    key = (name, strategy, H)
+    if key not in _RANDOM_CACHE:
+        net = _RANDOM_NETS[name]()
+        cpb = build_problem(net, ProblemSettings(horizon=H, strategy=strategy))
+        _RANDOM_CACHE[key] = (net, cpb, LPSolver(cpb, SolverSettings()))
+    return _RANDOM_CACHE[key]
+
+
+@settings(max_examples=30, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    name=st.sampled_from(sorted(_RANDOM_NETS)),
+    strategy=st.sampled_from(STRATEGIES),
+    seed=st.integers(0, 2**31 - 1),
+    fill=st.floats(0.0, 1.0),
+)
+def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, strategy, seed, fill):
+    # any state the plant can be in (up to jam density, full queues and chargers,
+    # releases due) gives a feasible penalty LP whose plan passes the evaluator
+    # and turns into valid commands
+    H = 4
+    net, cpb, lp = _random_problem(name, strategy, H)
+    rng = np.random.default_rng(seed)
+    s = empty_state(net)
+    jam = net.rho_j * net.length_km
+    n = rng.exponential(1.0, s.n.shape) * (rng.random(s.n.shape) < 0.7)
+    s.n[...] = n / np.maximum(n.sum(axis=(1, 2), keepdims=True), 1e-12) * (fill * jam)[:, None, None]
+    q = rng.exponential(1.0, s.queue.shape)
+    q[:, :, 0] = 0.0
+    s.queue[...] = q / q.sum(axis=(1, 2), keepdims=True) * (net.queue * rng.random(net.n_regions))[:, None, None]
+    rel = rng.exponential(1.0, s.release.shape)
+    rel[:, :, 0] = 0.0
+    s.release[...] = rel / rel.sum(axis=(1, 2, 3), keepdims=True) * (net.chargers * rng.random(net.n_regions))[:, None, None, None]
+    s.buffer[...] = rng.exponential(2.0, s.buffer.shape)
+    s.requested = s.vehicles_present()
+    s.ev_requested = float(s.n[:, :, 1:].sum() + s.buffer[:, :, 1:].sum() + s.queue.sum() + s.release.sum())
+    s.connected = float(s.release.sum())
+    forecast = rng.exponential(1.0, (H, len(net.origins), len(net.destinations), net.n_groups))
+    par = lp_parameters(cpb.layout, s, forecast, H)
+    res = lp.solve(par)
+    assert res.ok, res.status
+    rep = check_plan(net, par, res.values, strategy=strategy, transfer_cost=1e-3)
+    assert not rep.failures, str(rep)
+    assert rep.objective == pytest.approx(res.objective, rel=1e-6, abs=1e-6)
+    for c in plan_commands(net, cpb.layout, res.values, par, admit_all=strategy == "wdm"):
+        validate_command(net, c)
