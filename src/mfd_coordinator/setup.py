@@ -22,6 +22,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mfd-experiment = mfd_coordinator.experiments.cli:main",
+            "mfd-bench = mfd_coordinator.bench:main",
             "mfd-report = mfd_coordinator.experiments.cli:report_main",
             "coordinator = mfd_coordinator.coordinator_node:main",
             "mfd-coordinator = mfd_coordinator.coordinator_node:main",

@@ -184,7 +184,9 @@ class LPSolver:
         else:
             h.setOptionValue("solver", "simplex")
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
-        h.setOptionValue("time_limit", float(self.settings.time_limit_s))
+        # HiGHS measures time_limit against the instance's total run time, which
+        # keeps growing across warm re-solves: give each solve its own budget.
+        h.setOptionValue("time_limit", float(h.getRunTime() + self.settings.time_limit_s))
         t1 = time.perf_counter()
         h.run()
         t2 = time.perf_counter()
