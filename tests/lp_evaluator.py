@@ -90,7 +90,7 @@ def check_plan(
     unfulfilled_weight: float | None = None,
     wdm_buffer_weight: float = 1000.0,
     transfer_cost: float = 0.0,
-    held_release_weight: float = 1e4,
+    held_release_weight: float = 1e6,
     rtol: float = 1e-6,
 ) -> Report:
     """Check an LP solution against MODEL.md; returns a `Report` (see `.failures`).
@@ -242,10 +242,17 @@ def check_plan(
     # documented extra terms
     J = float(n.sum() + buf.sum() + que.sum() + chg.sum())
     J += transfer_cost * float(x.sum()) + held_release_weight * float(held.sum())
+    # charging time past the horizon of EVs connected within it: connected at step
+    # k, on the charger through step k + tau, of which k + tau - H steps lie beyond
+    for l in range(1, G):
+        tau = int(net.charging_steps[l])
+        beyond = np.maximum(0, np.arange(H) + tau - H)
+        J += float((conn[..., l - 1].sum(axis=(1, 2)) * beyond).sum())
     if strategy == "wdm":
         J += wdm_buffer_weight * float(buf.sum())
     if fulfilment == "penalty":
-        weight = float(H if unfulfilled_weight is None else unfulfilled_weight)
+        # default: the horizon plus the longest charge (see ProblemSettings.weight)
+        weight = float(H + net.charging_steps.max() if unfulfilled_weight is None else unfulfilled_weight)
         J += weight * unfulfilled
     rep.objective = J
     return rep

@@ -186,12 +186,14 @@ def ev_single():
 # step 3: the 2 released exit; nobody is released (none connected at 1) -> 2
 # step 4: the last 2 are released                                       -> 2
 # step 5: they exit                                                     -> 0
-# J(H = 6) = 4+4+4+2+2+0 = 16;  J(H = 3) = 12 (all 4 connected by step 2).
+# J(H = 6) = 4+4+4+2+2+0 = 16;  J(H = 3) = 12 (all 4 connected by step 2)
+# plus the charging past the horizon: the 2 connected at step 2 charge through
+# step 2 + tau = 4, one step past H = 3 each -> J(H = 3) = 14.
 # An EV may not exit before it has charged and the chargers bound the
 # connections, so nothing does better.
 @pytest.mark.parametrize("route", ROUTES)
 @pytest.mark.parametrize("fulfilment", ["penalty", "hard"])
-@pytest.mark.parametrize("H, expected", [(6, 16.0), (3, 12.0)])
+@pytest.mark.parametrize("H, expected", [(6, 16.0), (3, 14.0)])
 def test_ev_must_charge_before_exit_charger_capacity_binds(route, fulfilment, H, expected):
     net, s = ev_single()
     res, par, _ = solve(net, s, H, route=route, fulfilment=fulfilment)
@@ -256,7 +258,7 @@ def test_release_into_a_full_region_is_held_on_the_charger(route):
     # more step; the LP does the same at a cost of `held_release_weight` per step.
     # step 0: exit 0.6, release 2.6, hold 0.4 -> n 130, chargers 0.4
     # steps 1, 2: the region is at jam, Q = 0: nothing moves, the 0.4 stay held
-    # J = 3*(130 + 0.4) + 1e4 * 3*0.4 = 391.2 + 12000 (holding more only costs more)
+    # J = 3*(130 + 0.4) + 1e6 * 3*0.4 = 391.2 + 1.2e6 (holding more only costs more)
     net = network_from_dict(single_dict(groups=EV2, sampling_time_s=60))
     n = np.zeros((1, 1, 2))
     n[0, 0, 0] = 128.0
@@ -265,7 +267,7 @@ def test_release_into_a_full_region_is_held_on_the_charger(route):
     s = state_with(net, n=n, release=release)
     res, par, _ = solve(net, s, 3, route=route)
     assert res.ok, res.status
-    assert res.objective == pytest.approx(391.2 + 12000.0, rel=1e-6)
+    assert res.objective == pytest.approx(391.2 + 1.2e6, rel=1e-6)
     np.testing.assert_allclose(res.values["held"][:, 0], 0.4, atol=1e-5)
     np.testing.assert_allclose(res.values["n"].sum(axis=1), 130.0, atol=1e-5)
     assert_evaluator_agrees(net, par, res)

@@ -52,7 +52,7 @@ class ProblemSettings:
     # such a held release costs this many vehicle-steps per step: a last resort
     # that keeps the problem feasible from any measured state (a region near jam
     # density with known releases due would otherwise make it infeasible).
-    held_release_weight: float = 1e4
+    held_release_weight: float = 1e6
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -62,9 +62,12 @@ class ProblemSettings:
         if self.fulfilment not in ("penalty", "hard"):
             raise ValueError(f"fulfilment: 'penalty' or 'hard', got {self.fulfilment!r}")
 
-    @property
-    def weight(self) -> float:
-        return float(self.horizon if self.unfulfilled_weight is None else self.unfulfilled_weight)
+    def weight(self, net: Network) -> float:
+        """Cost of an EV unfulfilled at the horizon's end: the horizon plus the longest
+        charge by default, more than any connection can cost, so connecting wins."""
+        if self.unfulfilled_weight is not None:
+            return float(self.unfulfilled_weight)
+        return float(self.horizon + net.charging_steps.max())
 
 
 @dataclass
@@ -106,6 +109,19 @@ def _shift_matrix(H: int, taus: np.ndarray) -> sp.csr_matrix:
     rows = (k * V + v)[ok]
     cols = (src_k * V + v)[ok]
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(H * V, H * V))
+
+
+def charging_tail(H: int, taus: np.ndarray) -> np.ndarray:
+    """(H, V) steps an EV connected at step k spends on its charger after the horizon.
+
+    Within the horizon, a step in a queue and a step on a charger cost the same,
+    so without this term the LP is indifferent to *when* it connects an EV whose
+    charge outlasts the horizon, and a rolling horizon keeps postponing it (EVs
+    left queued forever). Counting the known charging time past step H makes
+    connecting earlier strictly better, as it is in the infinite-horizon cost.
+    """
+    k = np.arange(H)[:, None]
+    return np.maximum(0, k + taus[None, :] - H).astype(float)
 
 
 def restricted_columns(net: Network, lay: Layout, strategy: str) -> tuple[np.ndarray, np.ndarray]:
@@ -233,12 +249,17 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     in_system = cp.sum(n) + cp.sum(buf) + cp.sum(que) + cp.sum(chg)
     ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
     unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
-    objective = in_system + settings.transfer_cost * cp.sum(x) + settings.held_release_weight * cp.sum(held)
+    objective = (
+        in_system
+        + cp.sum(cp.multiply(charging_tail(H, taus), conn))
+        + settings.transfer_cost * cp.sum(x)
+        + settings.held_release_weight * cp.sum(held)
+    )
     if settings.strategy == "wdm":
         objective = objective + settings.wdm_buffer_weight * cp.sum(buf)
     if settings.fulfilment == "hard":
         cons.append(unfulfilled == 0)
     else:
-        objective = objective + settings.weight * unfulfilled
+        objective = objective + settings.weight(net) * unfulfilled
     problem = cp.Problem(cp.Minimize(objective), cons + nonneg)
     return CoordinatorProblem(net=net, settings=settings, layout=lay, problem=problem, params=p, vars=v)

@@ -177,7 +177,9 @@ class LPSolver:
             h.changeRowsBounds(len(self._keep), np.arange(len(self._keep), dtype=np.int32), rl, ru)
         if not warm:
             h.setOptionValue("solver", "ipm")
-            h.setOptionValue("run_crossover", "off")
+            # "choose": no crossover when the interior point is accurate (the fast
+            # case); crossover when IPX stops imprecise (seen on tiny, degenerate LPs)
+            h.setOptionValue("run_crossover", "choose")
         elif not self._solved_once and self.settings.first_solve == "ipm":
             h.setOptionValue("solver", "ipm")
             h.setOptionValue("run_crossover", "on")
