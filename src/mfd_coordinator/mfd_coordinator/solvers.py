@@ -37,6 +37,12 @@ class SolverSettings:
     tolerance: float = 1e-7
     # first solve of the warm-started route: "ipm" (then crossover for a basis) or "simplex"
     first_solve: str = "simplex"
+    # route "highs": a warm dual simplex that has not finished after this many
+    # seconds gives way to a cold interior-point solve (within time_limit_s).
+    # Warm re-solves mostly take well under a second but, in a congested
+    # network, a few stall for tens of seconds; the interior point's time hardly
+    # depends on the state.
+    warm_budget_s: float = 5.0
     threads: int = 1
 
     def __post_init__(self):
@@ -141,12 +147,23 @@ class LPSolver:
             data = self._problem_data()
             if route == "clarabel":
                 return self._solve_clarabel(data, t0)
-            return self._solve_highs(data, t0, warm=(route == "highs"))
+            if route == "highs-ipm":
+                return self._solve_highs(data, t0, warm=False, limit=self.settings.time_limit_s)
+            budget = min(self.settings.warm_budget_s, self.settings.time_limit_s)
+            res = self._solve_highs(data, t0, warm=True, limit=budget)
+            left = self.settings.time_limit_s - res.solve_time_s
+            if res.ok or left <= 0:
+                return res
+            cold = self._solve_highs(data, t0, warm=False, limit=left)
+            cold.solve_time_s += res.solve_time_s
+            cold.iterations += res.iterations
+            cold.status = cold.status if cold.ok else f"{res.status}, then interior point: {cold.status}"
+            return cold
         except Exception as err:  # noqa: BLE001 -- any solver trouble becomes a status
             return SolveResult(status=f"error: {type(err).__name__}: {err}", ok=False,
                                solve_time_s=time.perf_counter() - t0)
 
-    def _solve_highs(self, data, t0, warm: bool) -> SolveResult:
+    def _solve_highs(self, data, t0, warm: bool, limit: float) -> SolveResult:
         import highspy
 
         lb, ub, rl, ru = self._bounds(data["b"])
@@ -188,15 +205,17 @@ class LPSolver:
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
         # HiGHS measures time_limit against the instance's total run time, which
         # keeps growing across warm re-solves: give each solve its own budget.
-        h.setOptionValue("time_limit", float(h.getRunTime() + self.settings.time_limit_s))
+        h.setOptionValue("time_limit", float(h.getRunTime() + limit))
         t1 = time.perf_counter()
         h.run()
         t2 = time.perf_counter()
         status = h.getModelStatus()
         info = h.getInfo()
         ok = status == highspy.HighsModelStatus.kOptimal
-        if not ok and warm:
-            self._highs = None  # a failed warm start leaves an unknown basis: start cold next time
+        if not ok and warm and status != highspy.HighsModelStatus.kTimeLimit:
+            # a failed warm start leaves an unknown basis: start cold next time
+            # (a time-out leaves a valid basis, a fine start for the next solve)
+            self._highs = None
         res = SolveResult(
             status="optimal" if ok else h.modelStatusToString(status).lower(),
             ok=ok,
