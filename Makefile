@@ -3,8 +3,12 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 OUT    ?= results
+# The main job's rolling horizon: H steps, re-solved every M steps (see README, Performance).
+H      ?= 20
+M      ?= 5
+JOBS   ?= 2
 
-.PHONY: setup run test bench clean
+.PHONY: setup run experiment suite test bench clean
 
 $(BIN)/.installed: requirements.txt src/*/setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +19,18 @@ $(BIN)/.installed: requirements.txt src/*/setup.py
 
 setup: $(BIN)/.installed
 
-run: setup
-	$(BIN)/mfd-plant
+run: setup experiment suite
+
+# the case study: 3 scenarios x 4 strategies in closed loop, table + figures in $(OUT)/
+experiment: setup
+	$(BIN)/mfd-experiment --horizon $(H) --control-period $(M) --jobs $(JOBS) --out $(OUT)
+
+# the ROS 2 suite over DDS (simulator, coordinator, recorder processes), heavy demand, bag in $(OUT)/suite/
+suite: setup
+	$(BIN)/mfd-suite --params-file config/suite.params.yaml --horizon $(H) --steps 60 --out $(OUT)/suite
+
+bench: setup
+	$(BIN)/mfd-bench --out bench-results
 
 test: setup
 	$(BIN)/python -m pytest -q tests
