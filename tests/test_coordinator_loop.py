@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lp_evaluator import next_hops
+from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.coordinator import Coordinator, run_closed_loop, run_open_loop
 from mfd_coordinator.problem import STRATEGIES, ProblemSettings
 from mfd_coordinator.solvers import LPSolver, SolveResult, SolverSettings
@@ -50,11 +50,21 @@ def grid3(mean, groups=EVS, max_run_min=40):
 
 
 class Recording(Coordinator):
-    """A coordinator that remembers every state it was asked about and its answer."""
+    """A coordinator that remembers every state it was asked about, its answer,
+    and every LP it solved (parameters, result)."""
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
         self.seen = []
+        self.solves = []
+        solve = self.lp.solve
+
+        def capture(values, *args, **kwargs):
+            res = solve(values, *args, **kwargs)
+            self.solves.append((values, res))
+            return res
+
+        self.lp.solve = capture
 
     def command(self, state, forecast):
         cmd = super().command(state, forecast)
@@ -137,6 +147,12 @@ def run_recorded(net, strategy, steps, horizon=6):
     assert {s.source for s in res.statuses} == {"solve"}, [s.solver_status for s in res.statuses]
     for _, cmd, _ in coord.seen:
         assert_clean(cmd, net)
+    # every plan of the run passes the independent evaluator
+    assert len(coord.solves) == len(res.records)
+    for k, (par, sol) in enumerate(coord.solves):
+        rep = check_plan(net, par, sol.values, strategy=strategy, transfer_cost=coord.settings.transfer_cost)
+        assert not rep.failures, f"step {k}:\n{rep}"
+        assert rep.objective == pytest.approx(sol.objective, rel=1e-6)
     states = [s for s, _, _ in coord.seen] + [res.final_state]
     return coord, res, states
 
