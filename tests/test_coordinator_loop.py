@@ -190,6 +190,7 @@ def test_wdm_buffers_stay_empty_while_the_origin_can_receive(busy_grid):
         after = states[k + 1]
         demand = demand_series(net, sc, s.step, 1)[0]
         admitted = (s.buffer + demand - after.buffer).sum(axis=(1, 2))  # per origin
+        assert admitted.sum() == pytest.approx(rec.admitted, rel=1e-9, abs=1e-9)
         cap = entry_capacity(net, s.n.sum(axis=(1, 2)) / net.length_km) * net.ts_h
         room = net.rho_j[net.origins] * net.length_km[net.origins] - after.n[net.origins].sum(axis=(1, 2))
         buffered = after.buffer.sum(axis=(1, 2))
