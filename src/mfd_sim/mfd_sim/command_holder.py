@@ -5,14 +5,17 @@ window valid_from_step..valid_until_step.  At step k the plant applies the
 command with the latest valid_from_step <= k whose window still covers k,
 else the plant's default command (MODEL.md section 6).  A command is checked
 against the network (`validate_command`) when it arrives, so a bad one is
-refused with a reason and never reaches `Plant.step`.
+refused with a reason and never reaches `Plant.step`.  So is a command whose
+window ended before the plant's current step (it could never apply), and,
+when `KEEP` commands are held, one that starts later than all of them: a
+flood of commands for far-future steps never evicts the one in force.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from mfd_msgs_py import CommandMsg, Dims, decode_command
+from mfd_msgs_py import CommandMsg, Dims, MessageError, decode_command
 
 from .command import PlantCommand, validate_command
 from .messages import command_from_msg
@@ -32,17 +35,29 @@ class CommandHolder:
         self.net = net
         self.dims = dims
         self._held: list[HeldCommand] = []
+        self._now = 0  # the earliest step a command can still apply to (see forget_before)
 
     def offer(self, text: str) -> CommandMsg:
         """Decode and check a command; keep it.  Raises ValueError (MessageError) with the reason."""
         msg = decode_command(text, self.dims)
+        if msg.valid_until_step < self._now:
+            raise MessageError(
+                "valid_until_step",
+                f"command expired: valid for steps {msg.valid_from_step}..{msg.valid_until_step}, the plant is at step {self._now}",
+            )
         cmd = command_from_msg(msg)
         validate_command(self.net, cmd)
         # a newer command for the same start replaces the older one
-        self._held = [h for h in self._held if h.msg.valid_from_step != msg.valid_from_step]
-        self._held.append(HeldCommand(msg, cmd))
-        self._held.sort(key=lambda h: h.msg.valid_from_step)
-        del self._held[:-KEEP]
+        held = [h for h in self._held if h.msg.valid_from_step != msg.valid_from_step]
+        held.append(HeldCommand(msg, cmd))
+        held.sort(key=lambda h: h.msg.valid_from_step)
+        # when full, drop the one starting latest: never the command in force or the next ones
+        if len(held) > KEEP and held[-1].msg is msg:
+            raise MessageError(
+                "valid_from_step",
+                f"{KEEP} commands for earlier steps are held already; not keeping one from step {msg.valid_from_step}",
+            )
+        self._held = held[:KEEP]
         return msg
 
     def fresh_for(self, step: int) -> bool:
@@ -55,5 +70,6 @@ class CommandHolder:
         return live[-1] if live else None
 
     def forget_before(self, step: int) -> None:
-        """Drop commands that expired before `step` (they can never apply again)."""
+        """Drop commands that expired before `step` (they can never apply again); refuse such commands from now on."""
+        self._now = max(self._now, step)
         self._held = [h for h in self._held if h.msg.valid_until_step >= step]
