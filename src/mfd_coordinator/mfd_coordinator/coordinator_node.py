@@ -77,6 +77,9 @@ class CoordinatorNode(Node):
         except (TypeError, ValueError) as err:  # MessageError is a ValueError
             self.rejected += 1
             self.get_logger().warning(f"{kind} rejected: {err}")
+        except Exception as err:  # noqa: BLE001 -- a checker's bug must not end the node
+            self.rejected += 1
+            self.get_logger().error(f"{kind} rejected: unexpected {type(err).__name__} while checking it")
 
     def _on_state(self, msg) -> None:
         self._take("state", self.service.submit_state, msg)

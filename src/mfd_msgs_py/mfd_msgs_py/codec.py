@@ -45,10 +45,32 @@ _RULES = {
 }
 
 
+MAX_REASON = 400
+"""Longest `MessageError.reason`: the reason may quote the input (an unknown region id, a
+field name), and a multi-MB id must not become a multi-MB log line."""
+
+
+def printable(text: str, limit: int) -> str:
+    """`text` as one printable line of at most `limit` characters.
+
+    Error texts end up in logs, and they may quote hostile input: a control
+    character would break the line, and a lone surrogate (a JSON escape such
+    as \\ud800 decodes to one) cannot be encoded for the ROS logger at all.
+    Such characters are written as escapes.
+    """
+    if not text.isprintable():
+        text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class MessageError(ValueError):
-    """A message that cannot be encoded or decoded; names the field and the reason."""
+    """A message that cannot be encoded or decoded; names the field and the reason.
+
+    Both are printable and bounded (`printable`): safe to log whatever the input was.
+    """
 
     def __init__(self, field: str, reason: str):
+        field, reason = printable(str(field), MAX_TEXT), printable(str(reason), MAX_REASON)
         super().__init__(f"{field}: {reason}")
         self.field = field
         self.reason = reason

@@ -128,6 +128,10 @@ class SimulatorNode(Node):
             self.rejected += 1
             self.get_logger().warning(f"command rejected: {err}")
             return
+        except Exception as err:  # noqa: BLE001 -- a checker's bug must not end the node: the plant goes on
+            self.rejected += 1
+            self.get_logger().error(f"command rejected: unexpected {type(err).__name__} while checking it")
+            return
         self.get_logger().debug(f"command for steps {cmd.valid_from_step}..{cmd.valid_until_step}: {cmd.status}")
         if self.p.mode == "lockstep" and self._phase == "waiting" and self.session.has_fresh_command():
             self._advance()
