@@ -156,6 +156,7 @@ class LPSolver:
                 return res
             cold = self._solve_highs(data, t0, warm=False, limit=left)
             cold.solve_time_s += res.solve_time_s
+            cold.setup_time_s = res.setup_time_s  # t0 is before the warm attempt, which is solve time
             cold.iterations += res.iterations
             cold.status = cold.status if cold.ok else f"{res.status}, then interior point: {cold.status}"
             return cold
