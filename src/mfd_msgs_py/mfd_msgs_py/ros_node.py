@@ -8,6 +8,8 @@ what it takes).  ROS is imported only inside the functions that need it.
 
 from __future__ import annotations
 
+import os
+import re
 import sys
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -120,6 +122,44 @@ def _wants_help(argv: Sequence[str]) -> bool:
     return "-h" in user or "--help" in user
 
 
+def _rcl_reason(err: Exception) -> str:
+    """rcl's error text without its prefix and C source locations."""
+    text = str(err).removeprefix("failed to initialize rcl: ")
+    return re.sub(r", at [^,]*:\d+", "", text).strip()
+
+
+def init_ros(argv: Sequence[str]) -> str | None:
+    """`rclpy.init(args=argv)`; on malformed ROS arguments return rcl's reason instead of raising.
+
+    rcl also logs the failure on stderr itself; that line is held back while
+    rcl starts (and replayed if it starts), so a bad ``-p`` rule or
+    ``--params-file`` gives one line, the caller's.
+    """
+    import tempfile
+
+    import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _impl
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            rclpy.init(args=list(argv))
+            failure = None
+        except _impl.RCLError as err:
+            failure = _rcl_reason(err)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        if failure is None:
+            held.seek(0)
+            data = held.read()
+            if data:
+                os.write(2, data)
+    return failure
+
+
 def run_node(
     make_node: Callable[[], Any],
     prog: str,
@@ -143,7 +183,10 @@ def run_node(
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    rclpy.init(args=argv)
+    failure = init_ros(argv)
+    if failure is not None:
+        print(f"{prog}: bad ROS arguments: {failure}", file=sys.stderr)
+        return 2
     node = None
     code = 0
     try:
@@ -156,7 +199,7 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         code = getattr(node, "exit_code", 0) if node is not None else 0
     except (ValueError, ParameterException) as err:  # ParamError, ConfigError, rclpy type errors
-        print(f"{prog}: {err}", file=sys.stderr)
+        print(f"{prog}: {' '.join(str(err).split())}", file=sys.stderr)  # one line, whatever the text
         code = 2
     finally:
         if node is not None:

@@ -370,7 +370,7 @@ def load_network(path: str | Path | None = None) -> Network:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(err).split())}") from None  # one line
     return network_from_dict(data, source=str(path))
 
 
