@@ -39,10 +39,14 @@ class RecorderNode(Node):
         unknown = [t for t in p.topics if t not in TOPIC_QOS]
         if unknown:
             raise ValueError(f"parameter 'topics': {unknown[0]!r} is not a suite topic ({', '.join(sorted(TOPIC_QOS))})")
+        if not p.topics:
+            raise ValueError("parameter 'topics': empty, nothing to record")
         try:
             self.bag = BagWriter(path)  # refuses an existing path, before anything subscribes
         except WriterError as err:
             raise ValueError(f"parameter 'bag_path': {err}") from None
+        except OSError as err:  # e.g. a parent directory that does not exist or is not writable
+            raise ValueError(f"parameter 'bag_path': cannot create {path!r}: {err.strerror or err}") from None
         for topic in p.topics:
             self.create_subscription(
                 String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info), qos_profile(topic), raw=True
