@@ -51,16 +51,70 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def read_params_file(path: str | None) -> dict:
+    """A ROS params file as a mapping (empty without one); ConfigError, one line, if it cannot be used."""
+    if not path:
+        return {}
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except OSError as err:
+        raise ConfigError(f"--params-file {path}: cannot read: {err.strerror}") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"--params-file {path}: not valid YAML: {' '.join(str(err).split())}") from None
+    data = data or {}
+    bad = [k for k, v in data.items() if not (isinstance(v, dict) and isinstance(v.get("ros__parameters", {}), dict))] \
+        if isinstance(data, dict) else ["(top level)"]
+    if bad:
+        raise ConfigError(f"--params-file {path}: section {bad[0]!r} is not NODE: {{ros__parameters: {{...}}}}")
+    return data
+
+
+def _section(data: dict, node: str) -> dict:
+    for key in (node, f"/{node}"):
+        if key in data:
+            return data[key].get("ros__parameters") or {}
+    return {}
+
+
 def _file_param(path: str | None, node: str, name: str):
     """A parameter's value in a ROS params file (node section, then /**), or None."""
-    if not path:
-        return None
-    data = yaml.safe_load(Path(path).read_text()) or {}
-    for key in (node, f"/{node}", "/**"):
-        value = (data.get(key) or {}).get("ros__parameters", {}).get(name)
-        if value is not None:
-            return value
+    data = read_params_file(path)
+    for section in (_section(data, node), (data.get("/**") or {}).get("ros__parameters") or {}):
+        if section.get(name) is not None:
+            return section[name]
     return None
+
+
+NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.coordinator_node", "mfd_coordinator.recorder_node")
+
+
+def check_children(children: dict, params_file: str | None) -> None:
+    """Check every child's parameters (params file and command line) against its node's table.
+
+    Run before anything starts, so a bad value ends the suite with one line
+    instead of a half-started run (a recorder with an empty bag, a simulator
+    waiting for a coordinator that exited).  A name the node does not know in
+    its own section of the params file is refused too: the node would ignore
+    it silently.  Raises ParamError naming the node and the parameter.
+    """
+    import importlib
+
+    from mfd_msgs_py.ros_node import ParamError, coerce
+
+    data = read_params_file(params_file)
+    wild = (data.get("/**") or {}).get("ros__parameters") or {}
+    for name, (module, params) in children.items():
+        table = {p.name: p for p in importlib.import_module(module).PARAMS}
+        own = _section(data, name)
+        unknown = sorted(set(own) - set(table))
+        if unknown:
+            raise ParamError(f"{name}: unknown parameter {unknown[0]!r} in {params_file} (known: {', '.join(table)})")
+        merged = {**{k: v for k, v in wild.items() if k in table}, **own, **params}
+        for key, value in merged.items():
+            try:
+                coerce(table[key], value)
+            except ParamError as err:
+                raise ParamError(f"{name}: {err}") from None
 
 
 def _node_argv(module: str, params_file: str | None, params: dict) -> list[str]:
@@ -161,13 +215,26 @@ def main(argv: list[str] | None = None) -> int:
     if (out / "bag").exists():
         print(f"{PROG}: {out / 'bag'} exists already; choose another --out", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
-    config = args.config or _file_param(args.params_file, "simulator", "network_config") or None
+    for option, value, ok, bound in (
+        ("--horizon", args.horizon, args.horizon is None or args.horizon >= 1, ">= 1"),
+        ("--steps", args.steps, args.steps is None or args.steps >= 0, ">= 0"),
+        ("--timeout", args.timeout, args.timeout >= 0, ">= 0"),
+        ("--domain-id", args.domain_id, args.domain_id is None or 0 <= args.domain_id <= 232, "in 0..232"),
+    ):
+        if not ok:  # NaN is refused too
+            print(f"{PROG}: {option}: must be {bound}, got {value!r}", file=sys.stderr)
+            return 2
+    # everything is checked before anything starts: one line, and no half-started run
     try:
-        load_network(config)  # fail here, with one line, rather than in three children
-    except ConfigError as err:
+        config = args.config or _file_param(args.params_file, "simulator", "network_config") or None
+        net = load_network(config)  # fail here, with one line, rather than in three children
+        planned = plan_children(args, out)
+        check_children(planned, args.params_file)
+        net.scenario(planned["simulator"][1].get("scenario") or _file_param(args.params_file, "simulator", "scenario"))
+    except ValueError as err:  # ConfigError, ParamError
         print(f"{PROG}: {err}", file=sys.stderr)
         return 2
+    out.mkdir(parents=True, exist_ok=True)
 
     stop = threading.Event()
     interrupted = threading.Event()
@@ -181,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     children: dict[str, Child] = {}
     code = 0
     try:
-        for name, (module, params) in plan_children(args, out).items():
+        for name, (module, params) in planned.items():
             children[name] = Child(name, _node_argv(module, args.params_file, params), env, quiet=args.quiet)
         deadline = time.monotonic() + args.timeout if args.timeout > 0 else None
         ended = wait_any(list(children.values()), stop, deadline)
