@@ -74,12 +74,14 @@ METRIC_KEYS = ("avg_total_min", "avg_travel_min", "avg_waiting_min", "total_time
 
 
 # -- the network ----------------------------------------------------------------------
-def small_network_dict(grid: int = 3, mean_veh_per_h: float = 3000.0) -> dict:
+def small_network_dict(grid: int = 3, mean_veh_per_h: float = 3300.0) -> dict:
     """A grid x grid network with the default case's regions and a 20-minute demand peak.
 
     Origins at the corners, destinations mid-edge (`grid_network_dict`); EVs
     charge for 4 or 8 steps (instead of 20 and 40), so a run lasts about 35
-    steps of 60 s and every vehicle exits.
+    steps of 60 s and every vehicle exits.  At the default 3300 veh/h the 3 x 3
+    grid is near its capacity: the rolling-horizon coordinator clears it in 33
+    steps, the plant's default command alone (no control) gridlocks it.
     """
     d = grid_network_dict(grid, grid)
     d["groups"] = [
@@ -134,6 +136,8 @@ class RunReport:
     sources: dict = field(default_factory=dict)  # fresh / held / default (ROS) or solve / plan / fallback-plan / default
     fallback_as_documented: bool = False
     fallback_detail: str = ""
+    per_step: list = field(default_factory=list)  # [step, source, valid_from_step of the applied command or None]
+    trajectory_equals_fault_free: bool = False  # every step record equals the fault-free run's (to 1e-9)
     metrics: dict = field(default_factory=dict)
     degradation_pct: dict = field(default_factory=dict)
     wall_time_s: float = 0.0
@@ -149,6 +153,8 @@ def _finish_report(rep: RunReport, net: Network, records: list[StepRecord], base
     rep.vehicles_lost = conservation_gap(records)
     rep.conservation_max_rel_error = m.conservation_max_rel_error
     rep.steps_consecutive = [r.step for r in records] == list(range(len(records)))
+    rep.trajectory_equals_fault_free = len(records) == len(baseline.records) and all(
+        _records_equal(a, b) for a, b in zip(records, baseline.records))
     rep.all_exited = bool(records) and m.vehicles_requested - m.vehicles_exited <= 1e-6 * max(1.0, m.vehicles_requested)
     bm = baseline.metrics.as_dict()
     rep.degradation_pct = {k: _pct(rep.metrics[k], bm[k]) for k in METRIC_KEYS}
@@ -411,6 +417,7 @@ def run_relay_scenario(setup: Setup, name: str, fate: Callable[[int], int | None
         else:
             rep.fallback_detail = "fresh when the step's command arrived, else the latest command still valid, else default"
         rep.sources = _sources(trace)
+        rep.per_step = [list(t) for t in trace.steps]
         records = sim.session.records
     except Exception as err:  # noqa: BLE001 -- a crash is a result here
         rep.crashes.append(f"{type(err).__name__}: {err}")
@@ -527,6 +534,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
             f"killed at step {ks}, new coordinator from step {kr + 1}; held while the last command "
             f"(from step {last}) was valid, then default" if ok else f"differs: {bad[:3]}")
         rep.sources = _sources(trace)
+        rep.per_step = [list(t) for t in trace.steps]
     except Exception as err:  # noqa: BLE001
         rep.crashes.append(f"{type(err).__name__}: {err}")
     finally:
@@ -583,6 +591,7 @@ def run_simulator_restart(setup: Setup, restart_at: int | None = None) -> RunRep
         same = len(records) == len(setup.baseline.records) and all(
             _records_equal(a, b) for a, b in zip(records, setup.baseline.records))
         rep.fallback_as_documented = got == want and same
+        rep.per_step = [list(t) for t in got]
         rep.fallback_detail = (f"restarted at step {state.step} from its last published state; "
                                + ("trajectory identical to the fault-free run" if same else "trajectory differs"))
         rep.sources = dict(Counter(s for _, s, _ in got))
@@ -628,7 +637,9 @@ class _FailingSolves:
         self.failed += 1
         lp = self.coord.lp
         if self.mode == "time-limit":
+            # a warm re-solve that needs no iteration may finish within any limit: start cold
             settings = lp.settings
+            lp._highs = None
             lp.settings = dataclasses.replace(settings, time_limit_s=1e-9)
             try:
                 return self._lp_solve(values, *args, **kwargs)
@@ -674,6 +685,7 @@ def run_solver_failure(setup: Setup, mode: str, start: int | None = None, count:
             cmd = coord.command(plant.state, demand_series(net, net.scenario(), k, H))
             st = coord.last_status
             statuses.append(st.source)
+            rep.per_step.append([k, st.source, None])
             if start <= k < start + count:
                 held = plan_before.command_at(k) if plan_before is not None else None
                 want_source, want_cmd = ("fallback-plan", held) if held is not None else ("default", default)
@@ -704,7 +716,7 @@ def run_solver_failure(setup: Setup, mode: str, start: int | None = None, count:
 # -- all of it ------------------------------------------------------------------------------
 def run_all(
     grid: int = 3,
-    mean_veh_per_h: float = 3000.0,
+    mean_veh_per_h: float = 3300.0,
     horizon: int = 5,
     seeds: int = 1,
     scenarios: tuple = SCENARIOS,
@@ -739,8 +751,8 @@ def run_all(
             elif name == "coordinator-kill":
                 add(run_coordinator_kill(setup))
             elif name == "solver-failure":
-                for mode in FAILURE_MODES:
-                    add(run_solver_failure(setup, mode))
+                for mode, count in (("time-limit", 3), ("infeasible", 3), ("exception", horizon + 2)):
+                    add(run_solver_failure(setup, mode, count=count))
             elif name == "simulator-restart":
                 add(run_simulator_restart(setup))
     bm = baseline.metrics.as_dict()
@@ -803,7 +815,7 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description="Closed-loop fault scenarios on a small network "
                                  "(docs/robustness.md); prints the table and writes the figures as JSON.")
     ap.add_argument("--grid", type=int, default=3, help="grid size N: an N x N network (default 3)")
-    ap.add_argument("--mean", type=float, default=3000.0, help="mean demand over the 20-minute peak, veh/h (default 3000)")
+    ap.add_argument("--mean", type=float, default=3300.0, help="mean demand over the 20-minute peak, veh/h (default 3300)")
     ap.add_argument("--horizon", type=int, default=5, help="prediction horizon in steps (default 5)")
     ap.add_argument("--seeds", type=int, default=1, help="seeds of the random drop / delay runs (default 1)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated subset of {','.join(SCENARIOS)}")
