@@ -31,6 +31,7 @@ setup(
             "replay = mfd_coordinator.replay:main",
             "mfd-replay = mfd_coordinator.replay:main",
             "mfd-suite = mfd_coordinator.suite:main",
+            "mfd-robustness = mfd_coordinator.robustness:main",
         ],
     },
 )
