@@ -98,7 +98,7 @@ def test_coordinator_process_killed_and_restarted(setup):
     """SIGKILL mid-run: held commands while the last one's window lasts, then the default, then the new coordinator."""
     rep = rb.run_coordinator_kill(setup, down_steps=7)
     assert_sound(rep, SHORT_FAULT_BOUND_PCT)
-    assert rep.faults["kills"] == 1 and rep.faults["restarts"] == 1
+    assert rep.faults["kills"] == 1 and rep.faults["coordinator_restarts"] == 1
     assert rep.faults["steps_without_coordinator"] >= 7
     sources = [src for _, src, _ in rep.per_step]
     assert sources.count("held") >= 1 and sources.count("default") >= 1 and sources[-1] == "fresh"

@@ -70,6 +70,7 @@ HOLD_STEPS = 5  # the coordinator node's default: a command is valid for 5 steps
 LOCKSTEP_TIMEOUT_S = 60.0  # never reached by a solve here; the tool expires it when a command will not come
 SPIN_LIMIT_S = 120.0  # a run that takes longer than this is stuck
 SCENARIOS = ("fault-free", "drop", "delay", "coordinator-kill", "solver-failure", "simulator-restart")
+FAULT_KEYS = ("dropped", "delayed", "kills", "failed_solves", "restarts")  # what counts as an injected fault
 METRIC_KEYS = ("avg_total_min", "avg_travel_min", "avg_waiting_min", "total_time_spent_veh_h", "max_buffer_veh")
 
 
@@ -459,7 +460,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
 
     t0 = time.monotonic()
     kill_at = kill_at if kill_at is not None else max(2, setup.baseline.metrics.steps // 3)
-    rep = RunReport("coordinator-kill", None, {"kills": 0, "restarts": 0, "steps_without_coordinator": 0})
+    rep = RunReport("coordinator-kill", None, {"kills": 0, "coordinator_restarts": 0, "steps_without_coordinator": 0})
     domain = setup.domain()
     ros = _Ros(domain)
     trace = _Trace()
@@ -492,7 +493,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
             elif state["phase"] == "down":
                 if k >= state["killed_step"] + down_steps:
                     children.append(Child("coordinator", _coordinator_argv(setup.net_path, setup.horizon), env, quiet=True))
-                    rep.faults["restarts"] += 1
+                    rep.faults["coordinator_restarts"] += 1
                     state["phase"] = "joining"
                 elif sim._deadline > 0:
                     _expire_lockstep_timeout(sim)  # nobody will answer this state
@@ -756,7 +757,7 @@ def run_all(
             elif name == "simulator-restart":
                 add(run_simulator_restart(setup))
     bm = baseline.metrics.as_dict()
-    faults = sum(sum(v for k, v in r.faults.items() if isinstance(v, int) and k not in ("commands",)) for r in reports)
+    faults = sum(r.faults.get(k, 0) for r in reports for k in FAULT_KEYS)
     return {
         "network": {"name": net.name, "regions": net.n_regions, "grid": grid, "mean_veh_per_h": mean_veh_per_h,
                     "horizon": horizon, "hold_steps": HOLD_STEPS, "sampling_time_s": net.sampling_time_s},
@@ -789,6 +790,11 @@ def _row_text(rep: RunReport) -> str:
             f"avg total {rep.degradation_pct.get('avg_total_min', float('nan')):+.2f} %, {rep.wall_time_s:.1f} s")
 
 
+def _lost_text(gap: float) -> str:
+    """Vehicles lost: 0 when the conservation gap is float rounding (below 1e-9 veh), else the gap."""
+    return "0" if gap < 1e-9 else f"{gap:.3g}"
+
+
 def markdown(report: dict) -> str:
     """The report as a Markdown table (the one in docs/robustness.md)."""
     lines = [
@@ -800,7 +806,7 @@ def markdown(report: dict) -> str:
         rep = RunReport(**r)
         lines.append(
             f"| {rep.scenario} | {'' if rep.seed is None else rep.seed} | {_faults_text(rep) or '–'} | {rep.steps} | "
-            f"{'yes' if rep.all_exited else 'NO'} | {rep.vehicles_lost:.1g} | {len(rep.crashes)} | "
+            f"{'yes' if rep.all_exited else 'NO'} | {_lost_text(rep.vehicles_lost)} | {len(rep.crashes)} | "
             f"{'yes' if rep.fallback_as_documented else 'NO'} | {rep.degradation_pct['avg_total_min']:+.2f} % | "
             f"{rep.degradation_pct['total_time_spent_veh_h']:+.2f} % |")
     nc = report["no_control"]
