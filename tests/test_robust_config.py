@@ -24,7 +24,7 @@ TIMEOUT_S = 120  # a case that is not refused waits for subscribers and times ou
 
 
 def _cases(tmp: Path) -> dict:
-    """name -> (executable, args, fragments the error line must contain, paths that must not exist)."""
+    """name -> (executable, args, fragments the error line must contain, paths that must not exist[, env])."""
     (tmp / "bad.yaml").write_text("name: [\n")
     (tmp / "schema.yaml").write_text("name: x\n")
     (tmp / "notros.yaml").write_text("foo: 1\n")
@@ -46,9 +46,9 @@ def _cases(tmp: Path) -> dict:
         "sim-wrong-type": (*sim("-p", "max_steps:=abc"), ["'max_steps'", "expected int"], [res]),
         "sim-below-bound": (*sim("-p", "forecast_steps:=0"), ["'forecast_steps'", ">= 1"], [res]),
         "sim-nan": (*sim("-p", "forecast_noise:=.nan"), ["'forecast_noise'"], [res]),
-        "sim-malformed-rule": (*sim("-p", "max_steps"), ["bad ROS arguments", "-p max_steps"], [res]),
+        "sim-malformed-rule": (*sim("-p", "max_steps"), ["cannot start ROS", "-p max_steps"], [res]),
         "sim-missing-params-file": (*sim("--params-file", str(tmp / "none.params.yaml")),
-                                    ["bad ROS arguments", "none.params.yaml"], [res]),
+                                    ["cannot start ROS", "none.params.yaml"], [res]),
         "coord-horizon": ("coordinator", ["--ros-args", "-p", "horizon:=0"], ["'horizon'", ">= 1"], []),
         "coord-strategy": ("coordinator", ["--ros-args", "-p", "strategy:=best"], ["'strategy'", "'best'"], []),
         "coord-solver": ("coordinator", ["--ros-args", "-p", "solver_route:=gurobi"], ["'solver_route'"], []),
@@ -56,7 +56,7 @@ def _cases(tmp: Path) -> dict:
         "coord-network": ("coordinator", ["--ros-args", "-p", f"network_config:={tmp / 'bad.yaml'}"],
                           ["bad.yaml", "not valid YAML"], []),
         "coord-params-file": ("coordinator", ["--ros-args", "--params-file", str(tmp / "notros.yaml")],
-                              ["bad ROS arguments", "notros.yaml"], []),
+                              ["cannot start ROS", "notros.yaml"], []),
         "rec-bag-exists": ("recorder", ["--ros-args", "-p", f"bag_path:={tmp / 'exists'}"], ["'bag_path'", "exists"], []),
         "rec-bag-parent": ("recorder", ["--ros-args", "-p", f"bag_path:={tmp / 'a-file' / 'bag'}"],
                            ["'bag_path'", "cannot create"], [tmp / "a-file" / "bag"]),
@@ -82,6 +82,13 @@ def _cases(tmp: Path) -> dict:
         c[name] = ("mfd-suite", [*args, "--out", str(out)], frags, [out])
     c["suite-bad-choice"] = ("mfd-suite", ["--strategy", "best", "--out", str(tmp / "out-choice")],
                              ["--strategy", "'best'"], [tmp / "out-choice"])
+    # SROS2 enforced without the enclave's keys: the node must not start unprotected
+    secure = {"ROS_SECURITY_ENABLE": "true", "ROS_SECURITY_STRATEGY": "Enforce",
+              "ROS_SECURITY_KEYSTORE": str(tmp / "no-keystore")}
+    c["sim-security-enforced"] = ("simulator", ["--ros-args", "--enclave", "/mfd/simulator", "-p", f"results_path:={res}"],
+                                  ["cannot start ROS", "SECURITY ERROR", "mfd/simulator"], [res], secure)
+    c["coord-security-enforced"] = ("coordinator", ["--ros-args", "--enclave", "/mfd/coordinator"],
+                                    ["cannot start ROS", "SECURITY ERROR", "mfd/coordinator"], [], secure)
     return c
 
 
@@ -91,10 +98,10 @@ def runs(tmp_path_factory):
     cases = _cases(tmp)
 
     def run(item):
-        name, (exe, args, _, _) = item
+        name, (exe, args, _, _, *env) = item
         try:
             p = subprocess.run([str(BIN / exe), *args], capture_output=True, text=True, timeout=TIMEOUT_S,
-                               env=ros_env(fresh_domain_id()), stdin=subprocess.DEVNULL)
+                               env={**ros_env(fresh_domain_id()), **(env[0] if env else {})}, stdin=subprocess.DEVNULL)
             return name, p.returncode, p.stdout, p.stderr
         except subprocess.TimeoutExpired as err:
             out = err.stderr.decode(errors="replace") if isinstance(err.stderr, bytes) else (err.stderr or "")
@@ -116,7 +123,7 @@ def _names():
 @pytest.mark.parametrize("name", _names())
 def test_bad_configuration_is_refused_with_one_line(runs, name):
     cases, results = runs
-    exe, _, fragments, must_not_exist = cases[name]
+    exe, _, fragments, must_not_exist, *_ = cases[name]
     code, stdout, stderr = results[name]
     assert code == 2, (code, stderr[-2000:])
     lines = stderr.strip().splitlines()

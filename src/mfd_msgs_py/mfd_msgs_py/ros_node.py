@@ -129,11 +129,13 @@ def _rcl_reason(err: Exception) -> str:
 
 
 def init_ros(argv: Sequence[str]) -> str | None:
-    """`rclpy.init(args=argv)`; on malformed ROS arguments return rcl's reason instead of raising.
+    """`rclpy.init(args=argv)`; if rcl refuses to start, return its reason instead of raising.
 
-    rcl also logs the failure on stderr itself; that line is held back while
-    rcl starts (and replayed if it starts), so a bad ``-p`` rule or
-    ``--params-file`` gives one line, the caller's.
+    That is a malformed ``--ros-args`` (a ``-p`` rule, a ``--params-file``)
+    or a security set-up that cannot be met (``ROS_SECURITY_STRATEGY=Enforce``
+    without the enclave's keys).  rcl also logs the failure on stderr itself;
+    that output is held back while rcl starts (and replayed if it starts), so
+    the caller's line is the only one.
     """
     import tempfile
 
@@ -185,7 +187,7 @@ def run_node(
 
     failure = init_ros(argv)
     if failure is not None:
-        print(f"{prog}: bad ROS arguments: {failure}", file=sys.stderr)
+        print(f"{prog}: cannot start ROS: {failure}", file=sys.stderr)
         return 2
     node = None
     code = 0
