@@ -16,6 +16,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mfd_coordinator import robustness as rb
 from mfd_coordinator.coordinator import run_closed_loop
@@ -141,3 +143,51 @@ def test_robustness_command_refuses_bad_options(capsys):
             rb.main(argv)
         assert err.value.code == 2
     assert "earthquake" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def coordinator(setup):
+    from mfd_coordinator.coordinator import Coordinator
+
+    coord = Coordinator(setup.net, horizon=H)
+    return coord, coord.lp.solve
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # NaN from the "solver" meets the plan's ratios
+@given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["uniform", "huge", "negative", "nan", "mixed"]))
+@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
+def test_whatever_the_solver_returns_the_plant_applies_bounded_shares(setup, coordinator, seed, kind):
+    """The solver's values replaced by garbage: the coordinator either falls back or sends shares within bounds,
+    and the plant moves no more vehicles than physics allows (its own checks run every step)."""
+    from mfd_sim.command import outflow_share_sum, validate_command
+    from mfd_sim.model import demand_series
+    from mfd_sim.plant import Plant
+
+    net, sc = setup.net, setup.net.scenario()
+    rng = np.random.default_rng(seed)
+    coord, real = coordinator
+
+    def garbage(values, *args, **kwargs):
+        res = real(values, *args, **kwargs)
+        for name, v in res.values.items():
+            g = {"uniform": lambda s: rng.uniform(0, 50, s), "huge": lambda s: rng.uniform(0, 1e12, s),
+                 "negative": lambda s: -rng.uniform(0, 50, s), "nan": lambda s: np.full(s, np.nan),
+                 "mixed": lambda s: rng.choice([0.0, -1.0, 1e300, np.inf, 3.0], s)}[kind](v.shape)
+            res.values[name] = g
+        return res
+
+    plant = Plant(net, sc)
+    for _ in range(6):  # a loaded network
+        plant.step()
+    coord.lp.solve = garbage
+    for _ in range(4):
+        k = plant.state.step
+        cmd = coord.command(plant.state, demand_series(net, sc, k, H))
+        validate_command(net, cmd)
+        for a in cmd.arrays():
+            assert np.isfinite(a).all() and (a >= 0).all() and (a <= 1).all()
+        np.testing.assert_allclose(outflow_share_sum(net, cmd), 1.0, rtol=0, atol=1e-12)
+        before = plant.state.requested
+        rec = plant.step(cmd)  # raises InvariantViolation on any physical breach
+        assert rec.conservation_rel_error <= 1e-9 and (rec.density <= net.rho_j + 1e-9).all()
+        assert plant.state.requested >= before
