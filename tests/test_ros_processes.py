@@ -71,8 +71,9 @@ def test_replay_cli_reevaluates_the_bag(suite_run):
     assert m.returncode == 0, m.stderr
     recorded = json.loads((out / "results.json").read_text())["metrics"]
     assert json.loads(m.stdout)["avg_total_min"] == pytest.approx(recorded["avg_total_min"], rel=1e-12)
+    # re-solving every recorded state: generous, a loaded 2-core CI machine is slow
     c = subprocess.run([PY, "-m", "mfd_coordinator.replay", "coordinator", bag, "--json"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=300)
     assert c.returncode == 0, c.stdout + c.stderr
     cmp = json.loads(c.stdout)
     assert cmp["compared"] == N + 1 and cmp["max_abs_diff"] == 0.0 and cmp["differing_steps"] == []
