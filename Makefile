@@ -27,6 +27,7 @@ experiment: setup
 
 # the ROS 2 suite over DDS (simulator, coordinator, recorder processes), heavy demand, bag in $(OUT)/suite/
 suite: setup
+	rm -rf $(OUT)/suite
 	$(BIN)/mfd-suite --params-file config/suite.params.yaml --horizon $(H) --steps 60 --out $(OUT)/suite
 
 bench: setup
