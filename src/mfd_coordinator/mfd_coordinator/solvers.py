@@ -70,7 +70,6 @@ class LPSolver:
         self.cpb = cpb
         self.settings = settings or SolverSettings()
         self._highs = None
-        self._clarabel = None
         self._solved_once = False
         self._extract_structure()
 
