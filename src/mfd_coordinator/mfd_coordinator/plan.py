@@ -94,30 +94,11 @@ def plan_commands(
             exit=exit_[j],
             queue_release=qrel.reshape(R, D, G),
         )
-        cmd = _normalised(net, cmd)
+        # every layer's shares are its planned flows over their sum, or the default
+        # command's (zero-flow rule), so clipping the solver's float dust and
+        # rescaling to a sum of exactly 1 is all that is left to do
+        cmd = clamped_command(net, cmd)
         validate_command(net, cmd)
-        cmds.append(clamped_command(net, cmd))
+        cmds.append(cmd)
     return cmds
 
-
-def _normalised(net: Network, cmd: PlantCommand) -> PlantCommand:
-    """Clip shares to [0, 1] and make each layer's outflow shares sum to 1.
-
-    Solver tolerances leave shares slightly off; a layer whose planned flows
-    were all tiny already took the default shares, so the sum is positive.
-    """
-    from mfd_sim.command import outflow_share_sum
-
-    c = cmd.copy()
-    for a in c.arrays():
-        np.clip(a, 0.0, 1.0, out=a)
-    total = outflow_share_sum(net, c)
-    bad = total <= 0
-    if bad.any():  # cannot happen with the zero-flow rule; keep the plant safe anyway
-        d = default_command(net)
-        c.charge[bad] = d.charge[bad]
-        total = outflow_share_sum(net, c)
-    c.route /= total[net.edges[:, 0]]
-    c.charge /= total
-    c.exit /= total[net.destinations, np.arange(len(net.destinations)), 0]
-    return c

@@ -119,7 +119,11 @@ def validate_command(net: Network, cmd: PlantCommand) -> None:
 
 
 def clamped_command(net: Network, cmd: PlantCommand) -> PlantCommand:
-    """A copy of a validated command with its shares made exact.
+    """A copy of `cmd` with its shares made exact (clipped to [0, 1], sums of 1).
+
+    Apply it to a validated command, or before validating one built from a
+    plan; a command whose outflow shares sum to 0 comes out NaN and fails
+    validation.
 
     `validate_command` accepts shares up to SHARE_TOL outside the rules (float
     dust from a solver).  Applied as they are, such shares can move more
