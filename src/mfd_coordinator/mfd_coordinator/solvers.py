@@ -27,6 +27,7 @@ import scipy.sparse as sp
 
 from .problem import CoordinatorProblem, LPParameters
 
+IPM = "ipx"  # HiGHS's interior point, named explicitly
 ROUTES = ("highs", "highs-ipm", "clarabel", "cvxpy-clarabel", "cvxpy-highs")
 
 
@@ -193,12 +194,14 @@ class LPSolver:
             h.changeColsBounds(self._n, np.arange(self._n, dtype=np.int32), lb, ub)
             h.changeRowsBounds(len(self._keep), np.arange(len(self._keep), dtype=np.int32), rl, ru)
         if not warm:
-            h.setOptionValue("solver", "ipm")
+            # "ipx", not "ipm": with the optional highspy-extras installed, "ipm"
+            # means HiPO, which measured 4x slower on this LP
+            h.setOptionValue("solver", IPM)
             # "choose": no crossover when the interior point is accurate (the fast
             # case); crossover when IPX stops imprecise (seen on tiny, degenerate LPs)
             h.setOptionValue("run_crossover", "choose")
         elif not self._solved_once and self.settings.first_solve == "ipm":
-            h.setOptionValue("solver", "ipm")
+            h.setOptionValue("solver", IPM)
             h.setOptionValue("run_crossover", "on")
         else:
             h.setOptionValue("solver", "simplex")
@@ -260,7 +263,7 @@ class LPSolver:
     def _solve_cvxpy(self, route, t0) -> SolveResult:
         prob = self.cpb.problem
         if route == "cvxpy-highs":
-            opts = {"solver": "ipm", "run_crossover": "off", "time_limit": float(self.settings.time_limit_s)}
+            opts = {"solver": IPM, "run_crossover": "off", "time_limit": float(self.settings.time_limit_s)}
             prob.solve(solver=cp.HIGHS, highs_options=opts)
         else:
             prob.solve(solver=cp.CLARABEL, time_limit=float(self.settings.time_limit_s))
