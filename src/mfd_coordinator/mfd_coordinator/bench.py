@@ -13,6 +13,7 @@ import csv
 import multiprocessing as mp
 import os
 import platform
+import queue
 import resource
 import sys
 import time
@@ -32,8 +33,17 @@ def _states(net, scenario, first: int, count: int):
     return states
 
 
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
-    """Child process: build once, solve `reps` consecutive states, report timings."""
+    """Child process: build once, solve `reps` + 1 consecutive states.
+
+    Reports as it goes (sizes after the build, then one row per solve), so a
+    case stopped at the wall-clock limit still shows its size and the solves
+    it finished.
+    """
     try:
         from mfd_sim.model import demand_series
         from mfd_sim.network import grid_network_dict, load_network, network_from_dict
@@ -45,14 +55,13 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
 
         net = load_network() if grid == (4, 4) else network_from_dict(grid_network_dict(*grid))
         sc = net.scenario("heavy")
-        states = _states(net, sc, first_step, reps)
+        states = _states(net, sc, first_step, reps + 1)
         settings = ProblemSettings(horizon=horizon)
         solver_settings = SolverSettings(route=route, time_limit_s=time_limit)
         t = time.perf_counter()
         cpb = build_problem(net, settings)
         lp = LPSolver(cpb, solver_settings)
-        compile_s = time.perf_counter() - t
-        rows = []
+        q.put(("sizes", dict(sizes=lp.sizes(), compile_s=time.perf_counter() - t, peak_mb=_peak_mb())))
         for i, st in enumerate(states):
             t0 = time.perf_counter()
             if naive and i > 0:
@@ -64,60 +73,97 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
             if res.ok:
                 plan_commands(net, cpb.layout, res.values, values, steps=1)
             t2 = time.perf_counter()
-            rows.append(
-                dict(
-                    status=res.status,
-                    objective=res.objective,
-                    setup_s=res.setup_time_s if not naive or i == 0 else (t1 - t0) - res.solve_time_s,
-                    solve_s=res.solve_time_s,
-                    command_s=t2 - t1,
-                    total_s=t2 - t0,
-                    iterations=res.iterations,
-                )
+            row = dict(
+                status=res.status,
+                objective=res.objective,
+                setup_s=res.setup_time_s if not naive or i == 0 else (t1 - t0) - res.solve_time_s,
+                solve_s=res.solve_time_s,
+                command_s=t2 - t1,
+                total_s=t2 - t0,
+                iterations=res.iterations,
             )
-        q.put(dict(sizes=lp.sizes(), compile_s=compile_s, rows=rows,
-                   peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0))
+            q.put(("row", dict(row=row, peak_mb=_peak_mb())))
+        q.put(("done", {}))
     except Exception as err:  # noqa: BLE001 -- reported in the table
-        q.put(dict(error=f"{type(err).__name__}: {err}"))
+        q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
 
 
 def run_case(grid, horizon, route, reps=3, naive=False, time_limit=120.0, wall_limit=900.0, first_step=30):
+    """Run one case in a child process; returns what it reported before finishing or the wall limit."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_case, args=(q, grid, horizon, route, reps, naive, time_limit, first_step))
     t = time.perf_counter()
+    deadline = t + wall_limit
+    out = dict(rows=[])
     p.start()
-    p.join(wall_limit)
+    finished = False
+    last_event = time.perf_counter()
+    while not finished:
+        try:
+            kind, msg = q.get(timeout=max(0.01, min(1.0, deadline - time.perf_counter())))
+        except queue.Empty:
+            if time.perf_counter() >= deadline:
+                out["error"] = f"wall limit {wall_limit:.0f} s"
+                if "sizes" in out:  # the solve under way when the limit struck
+                    out["running_s"] = time.perf_counter() - last_event
+                break
+            if not p.is_alive() and q.empty():
+                out["error"] = f"child exited with code {p.exitcode}"
+                break
+            continue
+        last_event = time.perf_counter()
+        if kind == "row":
+            out["rows"].append(msg["row"])
+            out["peak_mb"] = msg["peak_mb"]
+        elif kind == "sizes":
+            out.update(msg)
+        elif kind == "error":
+            out.update(msg)
+            finished = True
+        else:
+            finished = True
     if p.is_alive():
         p.terminate()
-        p.join()
-        return dict(error=f"wall limit {wall_limit:.0f} s reached")
-    out = q.get() if not q.empty() else dict(error=f"child exited with code {p.exitcode}")
+    p.join()
     out["wall_s"] = time.perf_counter() - t
     return out
 
 
 def _summary(name, grid, horizon, route, out):
+    """One table row: medians of the re-solves (every solve after the first).
+
+    A case stopped at the wall limit keeps its sizes and finished solves; a
+    solve it did not finish shows as a lower bound, e.g. ``>585``.
+    """
     base = dict(case=name, grid=f"{grid[0]}x{grid[1]}", horizon=horizon, route=route)
+    rows = out.get("rows", [])
+    statuses = sorted({r["status"] for r in rows})
     if "error" in out:
-        return {**base, "status": out["error"]}
-    rows = out["rows"]
-    first, rest = rows[0], rows[1:] or rows[:1]
-    med = lambda k: float(np.median([r[k] for r in rest]))  # noqa: E731
-    return {
-        **base,
-        "status": ",".join(sorted({r["status"] for r in rows})),
-        **out["sizes"],
-        "compile_s": round(out["compile_s"], 3),
-        "first_solve_s": round(first["solve_s"], 3),
-        "setup_s": round(med("setup_s"), 4),
-        "solve_s": round(med("solve_s"), 3),
-        "command_s": round(med("command_s"), 4),
-        "total_s": round(med("total_s"), 3),
-        "iterations": int(med("iterations")),
-        "objective": round(float(np.median([r["objective"] for r in rows])), 4),
-        "peak_mb": round(out["peak_mb"], 0),
-    }
+        statuses.append(out["error"])
+    row = {**base, "status": ",".join(statuses), **out.get("sizes", {})}
+    if "compile_s" in out:
+        row["compile_s"] = round(out["compile_s"], 3)
+    unfinished = f">{out['running_s']:.0f}" if "running_s" in out else ""
+    row["first_solve_s"] = round(rows[0]["solve_s"], 3) if rows else unfinished
+    rest = rows[1:]
+    if not rest:
+        row["solve_s"] = row["total_s"] = unfinished if rows else ""
+    else:
+        med = lambda k: float(np.median([r[k] for r in rest]))  # noqa: E731
+        row.update(
+            setup_s=round(med("setup_s"), 4),
+            solve_s=round(med("solve_s"), 3),
+            command_s=round(med("command_s"), 4),
+            total_s=round(med("total_s"), 3),
+            iterations=int(med("iterations")),
+        )
+    if rows:
+        row["objective"] = round(float(np.median([r["objective"] for r in rows])), 4)
+    row["re_solves"] = len(rest)
+    if "peak_mb" in out:
+        row["peak_mb"] = round(out["peak_mb"], 0)
+    return row
 
 
 def machine() -> str:
@@ -138,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="bench-results", help="folder for bench.csv")
     ap.add_argument("--horizon", type=int, default=60, help="horizon of the route comparison (default 60)")
     ap.add_argument("--routes", default="highs,highs-ipm,clarabel,cvxpy-highs,cvxpy-clarabel")
-    ap.add_argument("--reps", type=int, default=3, help="consecutive MPC states per case (median of re-solves)")
+    ap.add_argument("--reps", type=int, default=3, help="re-solves per case after the first solve, on consecutive MPC states (their median is reported)")
     ap.add_argument("--time-limit", type=float, default=120.0, help="solver time limit per solve, s")
     ap.add_argument("--wall-limit", type=float, default=900.0, help="wall-clock limit per case, s")
     ap.add_argument("--scaling", default="4x4:30,4x4:60,4x4:120,8x8:60,12x12:60",
@@ -172,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
         w.writeheader()
         w.writerows(table)
     cols = ["case", "grid", "horizon", "route", "variables", "constraints", "nonzeros", "compile_s",
-            "first_solve_s", "setup_s", "solve_s", "command_s", "total_s", "objective", "peak_mb", "status"]
+            "first_solve_s", "setup_s", "solve_s", "command_s", "total_s", "re_solves", "iterations", "objective",
+            "peak_mb", "status"]
     print()
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -1,0 +1,32 @@
+"""mfd-bench: its table and CSV on a small case, and a case stopped at the wall limit."""
+
+import csv
+
+from mfd_coordinator.bench import _summary, main, run_case
+
+
+def test_bench_routes_agree_and_csv_has_every_case(tmp_path, capsys):
+    assert main(["--out", str(tmp_path), "--horizon", "4", "--routes", "highs,highs-ipm,clarabel",
+                 "--reps", "3", "--scaling", "3x3:3", "--no-naive"]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "bench.csv")))
+    assert [(r["case"], r["grid"], r["horizon"], r["route"]) for r in rows] == [
+        ("route", "4x4", "4", "highs"), ("route", "4x4", "4", "highs-ipm"), ("route", "4x4", "4", "clarabel"),
+        ("scaling", "3x3", "3", "highs-ipm"),
+    ]
+    for r in rows:
+        assert r["status"] == "optimal", r
+        assert int(r["re_solves"]) == 3
+        assert float(r["solve_s"]) > 0 and int(r["variables"]) > 0 and float(r["peak_mb"]) > 0
+    objs = [float(r["objective"]) for r in rows[:3]]
+    assert max(objs) - min(objs) <= 1e-4 * max(1.0, abs(objs[0]))
+    out = capsys.readouterr().out
+    assert "| route | 4x4 | 4 | highs |" in out and "machine:" in out
+
+
+def test_case_stopped_at_wall_limit_keeps_sizes_and_shows_a_lower_bound():
+    # Clarabel needs minutes for the default case at H = 60; the wall limit stops it
+    out = run_case((4, 4), 60, "clarabel", reps=1, wall_limit=40.0)
+    row = _summary("route", (4, 4), 60, "clarabel", out)
+    assert "wall limit 40 s" in row["status"]
+    assert row["variables"] > 50_000 and row["re_solves"] == 0
+    assert str(row["first_solve_s"]).startswith(">") and float(row["first_solve_s"][1:]) > 0
