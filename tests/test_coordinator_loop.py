@@ -330,3 +330,30 @@ def test_default_case_closed_loop_every_strategy_few_steps():
         res = run_closed_loop(net, net.scenario("heavy"), strategy=strategy, horizon=5, max_steps=4)
         assert [s.source for s in res.statuses] == ["solve"] * 4
         assert res.metrics.conservation_max_rel_error < 1e-9
+
+
+def test_a_plan_builds_only_the_commands_that_are_used():
+    net = grid2(groups=EVS, mean=3000.0)
+    coord = Coordinator(net, "proposed", 6, control_period=2)
+    log = drive(net, coord, 4)
+    assert [st.source for st, _, _ in log] == ["solve", "plan", "solve", "plan"]
+    built = sorted(coord.plan.commands._cache)
+    assert len(coord.plan.commands) == 6 and built == [0, 1]
+    # a later step asked for (the fallback path) is built then, and equals the eager build
+    later = coord.plan.command_at(coord.plan.start_step + 4)
+    assert later is not None and sorted(coord.plan.commands._cache) == [0, 1, 4]
+    validate_command(net, later)
+
+
+def test_a_planned_step_that_cannot_be_made_valid_is_no_command(monkeypatch):
+    net = grid2(groups=EVS, mean=3000.0)
+    coord = Coordinator(net, "proposed", 4)
+    drive(net, coord, 1)
+    plan = coord.plan
+
+    def refuse(_net, _cmd):
+        raise ValueError("route: shares do not sum to 1")
+
+    monkeypatch.setattr("mfd_coordinator.plan.validate_command", refuse)
+    assert plan.command_at(plan.start_step + 2) is None  # the caller falls back
+    assert plan.command_at(plan.start_step) is not None  # built before, kept

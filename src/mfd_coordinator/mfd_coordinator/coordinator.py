@@ -25,7 +25,7 @@ from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
 from mfd_sim.runner import run_is_over
 
-from .plan import Plan, plan_commands
+from .plan import Plan, planned_commands
 from .problem import ProblemSettings, build_problem
 from .solvers import LPSolver, SolverSettings
 from .state_io import lp_parameters
@@ -78,7 +78,7 @@ class Coordinator:
         if not res.ok:
             return None, st
         try:
-            cmds = plan_commands(
+            cmds = planned_commands(
                 self.net, self.cpb.layout, res.values, values, admit_all=self.settings.strategy == "wdm"
             )
         except ValueError as err:  # a plan that cannot be turned into a valid command is a failure

@@ -10,6 +10,7 @@ released as chargers free up; admit all), so a command is never NaN.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,14 +29,20 @@ class Plan:
     """The commands of one solve, for steps start_step .. start_step + len - 1."""
 
     start_step: int
-    commands: list[PlantCommand]
+    commands: Sequence[PlantCommand]
     objective: float
     status: str
     predicted_density: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (H, R)
 
     def command_at(self, step: int) -> PlantCommand | None:
+        """The planned command for `step`; None outside the plan or if it cannot be made valid."""
         j = step - self.start_step
-        return self.commands[j] if 0 <= j < len(self.commands) else None
+        if not 0 <= j < len(self.commands):
+            return None
+        try:
+            return self.commands[j]
+        except ValueError:  # the caller falls back as for a missing plan step
+            return None
 
     @property
     def valid_until(self) -> int:
@@ -48,17 +55,58 @@ def _ratio(num, den, fallback):
     return np.where(ok, num / safe, fallback)
 
 
-def plan_commands(
+class PlannedCommands(Sequence):
+    """A plan's commands, each clamped and validated when first asked for.
+
+    A control period of M uses M of the H planned steps (more only while a
+    failed solve falls back on the plan), so building all H on every solve
+    would be wasted work.
+    """
+
+    def __init__(self, net: Network, shares: dict):
+        self._net = net
+        self._shares = shares
+        self._cache: dict[int, PlantCommand] = {}
+
+    def __len__(self) -> int:
+        return len(self._shares["admission"])
+
+    def __getitem__(self, j):
+        if isinstance(j, slice):
+            return [self[i] for i in range(*j.indices(len(self)))]
+        if j < 0:
+            j += len(self)
+        if not 0 <= j < len(self):
+            raise IndexError(j)
+        if j not in self._cache:
+            cmd = PlantCommand(**{k: v[j] for k, v in self._shares.items()})
+            # every layer's shares are its planned flows over their sum, or the default
+            # command's (zero-flow rule), so clipping the solver's float dust and
+            # rescaling to a sum of exactly 1 is all that is left to do
+            cmd = clamped_command(self._net, cmd)
+            validate_command(self._net, cmd)
+            self._cache[j] = cmd
+        return self._cache[j]
+
+
+def planned_commands(
     net: Network,
     lay: Layout,
     values: dict,
     params: LPParameters,
     admit_all: bool = False,
     steps: int | None = None,
-) -> list[PlantCommand]:
-    """Commands for the first `steps` (default all) planned steps of an LP solution."""
+) -> PlannedCommands:
+    """Commands for the first `steps` (default all) planned steps of an LP solution, built lazily.
+
+    Raises ValueError at once if the solution is not finite or its first
+    command is not valid, so a bad plan is refused when it is made.
+    """
     H = values["n"].shape[0]
     steps = H if steps is None else min(steps, H)
+    for name in ("n", "transfer", "to_station", "exit", "connect", "admit", "buffer", "queue"):
+        if not np.all(np.isfinite(values[name][:steps])):
+            raise ValueError(f"{name}: the solution is not finite")
     R, D, G, E, O = lay.R, lay.D, lay.G, lay.E, lay.O
     default = default_command(net)
     x = np.maximum(values["transfer"][:steps], 0.0)
@@ -73,32 +121,33 @@ def plan_commands(
     out_e = out[:, lay.edge_layer_src]
     route = _ratio(x, out_e, default.route.reshape(-1)[None, :]).reshape(steps, E, D, G)
     ev_out = out[:, lay.ev_layers]
-    charge_ev = _ratio(ch, ev_out, default.charge.reshape(-1)[lay.ev_layers][None, :])
+    charge = np.zeros((steps, R * D * G))
+    charge[:, lay.ev_layers] = _ratio(ch, ev_out, default.charge.reshape(-1)[lay.ev_layers][None, :])
     exit_ = _ratio(ex, out[:, lay.exit_layers], default.exit[None, :])
     # queue release: the planned connections not served by this step's arrivals
     from_queue = np.maximum(conn - ch, 0.0)
-    release_ev = _ratio(from_queue, que_at, 1.0)
+    queue_release = np.ones((steps, R * D * G))
+    queue_release[:, lay.ev_layers] = _ratio(from_queue, que_at, 1.0)
     available = buf_at + params.demand[:steps]
     admission = np.ones_like(adm) if admit_all else _ratio(adm, available, 1.0)
-
-    cmds = []
-    for j in range(steps):
-        charge = np.zeros(R * D * G)
-        charge[lay.ev_layers] = charge_ev[j]
-        qrel = np.ones(R * D * G)
-        qrel[lay.ev_layers] = release_ev[j]
-        cmd = PlantCommand(
-            admission=admission[j].reshape(O, D, G),
-            route=route[j],
-            charge=charge.reshape(R, D, G),
-            exit=exit_[j],
-            queue_release=qrel.reshape(R, D, G),
-        )
-        # every layer's shares are its planned flows over their sum, or the default
-        # command's (zero-flow rule), so clipping the solver's float dust and
-        # rescaling to a sum of exactly 1 is all that is left to do
-        cmd = clamped_command(net, cmd)
-        validate_command(net, cmd)
-        cmds.append(cmd)
+    cmds = PlannedCommands(net, dict(
+        admission=admission.reshape(steps, O, D, G),
+        route=route,
+        charge=charge.reshape(steps, R, D, G),
+        exit=exit_,
+        queue_release=queue_release.reshape(steps, R, D, G),
+    ))
+    cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
     return cmds
 
+
+def plan_commands(
+    net: Network,
+    lay: Layout,
+    values: dict,
+    params: LPParameters,
+    admit_all: bool = False,
+    steps: int | None = None,
+) -> list[PlantCommand]:
+    """Every command of `planned_commands`, built now."""
+    return list(planned_commands(net, lay, values, params, admit_all, steps))
