@@ -8,6 +8,8 @@ values (about a millisecond) to get the conic data ``A x + s = b`` with
   become column bounds, the matrix is passed once and kept, and each re-solve
   only changes bounds, so dual simplex starts from the previous optimal basis
   (still dual feasible: the cost and the matrix never change);
+  when a warm start stalls (``warm_budget_s``), the interior point finishes
+  the solve with crossover, and its optimal basis seeds the next warm start;
 * ``highs-ipm``: HiGHS interior point on the same model, cold every time;
 * ``clarabel``: Clarabel on the extracted data (``clarabel.DefaultSolver``);
 * ``cvxpy-clarabel`` / ``cvxpy-highs``: the plain ``problem.solve`` routes.
@@ -154,7 +156,9 @@ class LPSolver:
             left = self.settings.time_limit_s - res.solve_time_s
             if res.ok or left <= 0:
                 return res
-            cold = self._solve_highs(data, t0, warm=False, limit=left)
+            # with crossover, the interior point's solution comes with an optimal
+            # basis, which then seeds the next warm start
+            cold = self._solve_highs(data, t0, warm=False, limit=left, seed_warm=True)
             cold.solve_time_s += res.solve_time_s
             cold.setup_time_s = res.setup_time_s  # t0 is before the warm attempt, which is solve time
             cold.iterations += res.iterations
@@ -164,7 +168,7 @@ class LPSolver:
             return SolveResult(status=f"error: {type(err).__name__}: {err}", ok=False,
                                solve_time_s=time.perf_counter() - t0)
 
-    def _solve_highs(self, data, t0, warm: bool, limit: float) -> SolveResult:
+    def _solve_highs(self, data, t0, warm: bool, limit: float, seed_warm: bool = False) -> SolveResult:
         import highspy
 
         lb, ub, rl, ru = self._bounds(data["b"])
@@ -199,7 +203,7 @@ class LPSolver:
             h.setOptionValue("solver", IPM)
             # "choose": no crossover when the interior point is accurate (the fast
             # case); crossover when IPX stops imprecise (seen on tiny, degenerate LPs)
-            h.setOptionValue("run_crossover", "choose")
+            h.setOptionValue("run_crossover", "on" if seed_warm else "choose")
         elif not self._solved_once and self.settings.first_solve == "ipm":
             h.setOptionValue("solver", IPM)
             h.setOptionValue("run_crossover", "on")
@@ -230,6 +234,8 @@ class LPSolver:
         if ok:
             self._solved_once = True
             res.values = self._unpack(np.asarray(h.getSolution().col_value))
+            if seed_warm and h.getInfo().basis_validity == 1:
+                self._highs = h
         return res
 
     def _solve_clarabel(self, data, t0) -> SolveResult:

@@ -1,0 +1,53 @@
+"""Route "highs": warm dual simplex, and the interior point that seeds it when it stalls."""
+
+import numpy as np
+import pytest
+
+from mfd_coordinator.problem import ProblemSettings, build_problem
+from mfd_coordinator.solvers import LPSolver, SolverSettings
+from mfd_coordinator.state_io import lp_parameters
+from mfd_sim.model import demand_series
+from mfd_sim.network import load_network
+from mfd_sim.runner import run_plant
+
+H = 5
+
+
+@pytest.fixture(scope="module")
+def case():
+    net = load_network()
+    sc = net.scenario("heavy")
+    _, _, plant = run_plant(net, sc, max_steps=25)
+    states = [plant.state.copy()]
+    for _ in range(3):
+        plant.step()
+        states.append(plant.state.copy())
+    cpb = build_problem(net, ProblemSettings(horizon=H))
+    values = [lp_parameters(cpb.layout, st, demand_series(net, sc, st.step, H), H) for st in states]
+    return cpb, values
+
+
+def test_a_stalled_warm_start_is_finished_by_the_interior_point_whose_basis_seeds_the_next(case):
+    cpb, values = case
+    reference = LPSolver(cpb, SolverSettings(route="highs-ipm"))
+    lp = LPSolver(cpb, SolverSettings(route="highs", warm_budget_s=1e-9))  # every warm attempt stalls
+    first = lp.solve(values[0])
+    assert first.ok and first.objective == pytest.approx(reference.solve(values[0]).objective, rel=1e-6)
+    assert lp._highs is not None and lp._highs.getInfo().basis_validity == 1  # crossover's basis kept
+    lp.settings = SolverSettings(route="highs")
+    for v in values[1:]:
+        warm, cold = lp.solve(v), reference.solve(v)
+        assert warm.ok and cold.ok
+        assert warm.objective == pytest.approx(cold.objective, rel=1e-6, abs=1e-6)
+        # no interior point in the warm re-solve: it ran the dual simplex from the kept basis
+        assert lp._highs.getInfo().ipm_iteration_count == 0
+        for name in ("n", "admit", "connect"):
+            assert np.all(warm.values[name] >= -1e-6)
+
+
+def test_warm_and_cold_routes_agree_over_consecutive_states(case):
+    cpb, values = case
+    warm = LPSolver(cpb, SolverSettings(route="highs"))
+    cold = LPSolver(cpb, SolverSettings(route="highs-ipm"))
+    objs = [(warm.solve(v).objective, cold.solve(v).objective) for v in values]
+    assert all(np.isfinite(a) and a == pytest.approx(b, rel=1e-6) for a, b in objs)
