@@ -3,7 +3,8 @@
 Every case runs in a child process of its own (so its peak memory can be read
 and a solve that runs away can be stopped at a wall-clock limit) on states
 taken from the plant under the default command (a loaded network, heavy
-demand).  Printed as a table and written as CSV.
+demand), or, for the closed-loop cases, as the coordinator meets them on
+the plant.  Printed as a table and written as CSV.
 """
 
 from __future__ import annotations
@@ -88,11 +89,54 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
         q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
 
 
+def _closed_loop_case(q, horizon, period, steps, route, time_limit):
+    """Child process: the coordinator on the plant, as in the main job, timing every solve."""
+    try:
+        from mfd_sim.model import demand_series
+        from mfd_sim.network import load_network
+        from mfd_sim.plant import Plant
+
+        from .coordinator import Coordinator
+        from .solvers import SolverSettings
+
+        net = load_network()
+        sc = net.scenario("heavy")
+        t = time.perf_counter()
+        coord = Coordinator(net, "proposed", horizon, period, SolverSettings(route=route, time_limit_s=time_limit))
+        q.put(("sizes", dict(sizes=coord.lp.sizes(), compile_s=time.perf_counter() - t, peak_mb=_peak_mb())))
+        plant = Plant(net, sc)
+        for _ in range(steps):
+            forecast = demand_series(net, sc, plant.state.step, horizon)
+            t0 = time.perf_counter()
+            cmd = coord.command(plant.state, forecast)
+            t1 = time.perf_counter()
+            st = coord.last_status
+            if st.source != "plan":
+                row = dict(status=st.solver_status if st.source == "solve" else f"{st.source}: {st.solver_status}",
+                           objective=st.objective, setup_s=st.setup_time_s, solve_s=st.solve_time_s,
+                           command_s=max(0.0, (t1 - t0) - st.solve_time_s - st.setup_time_s), total_s=t1 - t0,
+                           iterations=st.iterations)
+                q.put(("row", dict(row=row, peak_mb=_peak_mb())))
+            plant.step(cmd)
+        q.put(("done", {}))
+    except Exception as err:  # noqa: BLE001 -- reported in the table
+        q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
+
+
 def run_case(grid, horizon, route, reps=3, naive=False, time_limit=120.0, wall_limit=900.0, first_step=30):
     """Run one case in a child process; returns what it reported before finishing or the wall limit."""
+    return _run_child(_case, (grid, horizon, route, reps, naive, time_limit, first_step), wall_limit)
+
+
+def run_closed_loop_case(horizon, period, steps, route, time_limit=120.0, wall_limit=900.0):
+    """The default case in closed loop (heavy, proposed) for `steps` steps, one row per solve."""
+    return _run_child(_closed_loop_case, (horizon, period, steps, route, time_limit), wall_limit)
+
+
+def _run_child(target, args, wall_limit):
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_case, args=(q, grid, horizon, route, reps, naive, time_limit, first_step))
+    p = ctx.Process(target=target, args=(q, *args))
     t = time.perf_counter()
     deadline = t + wall_limit
     out = dict(rows=[])
@@ -191,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="grid:horizon cases for the scaling table (route highs-ipm); '' for none")
     ap.add_argument("--scaling-route", default="highs-ipm")
     ap.add_argument("--no-naive", action="store_true", help="skip the rebuild-every-step route")
+    ap.add_argument("--closed-loop", default="20:2:90,60:1:8",
+                    help="H:M:steps cases of the default case in closed loop (heavy, proposed, from an empty "
+                         "network), each with --closed-loop-routes; '' for none")
+    ap.add_argument("--closed-loop-routes", default="highs,highs-ipm")
     args = ap.parse_args(argv)
 
     cases = [("route", (4, 4), args.horizon, r, False) for r in args.routes.split(",") if r]
@@ -201,10 +249,18 @@ def main(argv: list[str] | None = None) -> int:
         rows, cols = (int(v) for v in g.split("x"))
         cases.append(("scaling", (rows, cols), int(h), args.scaling_route, False))
 
+    for item in filter(None, args.closed_loop.split(",")):
+        h, m, k = (int(v) for v in item.split(":"))
+        for r in filter(None, args.closed_loop_routes.split(",")):
+            cases.append((f"closed loop M={m}, {k} steps", (4, 4), h, r, (m, k)))
+
     print(f"machine: {machine()}", flush=True)
     table = []
-    for name, grid, H, route, naive in cases:
-        out = run_case(grid, H, route, args.reps, naive, args.time_limit, args.wall_limit)
+    for name, grid, H, route, extra in cases:
+        if name.startswith("closed loop"):
+            out = run_closed_loop_case(H, *extra, route, args.time_limit, args.wall_limit)
+        else:
+            out = run_case(grid, H, route, args.reps, extra, args.time_limit, args.wall_limit)
         row = _summary(name, grid, H, route, out)
         table.append(row)
         print("  " + "  ".join(f"{k}={v}" for k, v in row.items()), flush=True)
