@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 OUT    ?= results
 # The main job's rolling horizon: H steps, re-solved every M steps (see README, Performance).
 H      ?= 20
-M      ?= 5
+M      ?= 1
 JOBS   ?= 2
 
 .PHONY: setup run experiment suite test bench clean

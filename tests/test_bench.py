@@ -31,3 +31,11 @@ def test_case_stopped_at_wall_limit_keeps_sizes_and_shows_a_lower_bound():
     assert "wall limit 40 s" in row["status"]
     assert row["variables"] > 50_000 and row["re_solves"] == 0
     assert str(row["first_solve_s"]).startswith(">") and float(row["first_solve_s"][1:]) > 0
+
+
+def test_summary_takes_the_objective_of_the_solves_that_finished():
+    rows = [dict(status=s, objective=o, setup_s=0.1, solve_s=t, command_s=0.0, total_s=t, iterations=1)
+            for s, o, t in [("time limit reached", float("nan"), 300.0), ("optimal", 12.5, 250.0)]]
+    row = _summary("scaling", (8, 8), 60, "highs-ipm", dict(rows=rows, sizes=dict(variables=1), compile_s=2.0))
+    assert row["objective"] == 12.5 and row["first_solve_s"] == 300.0 and row["solve_s"] == 250.0
+    assert row["status"] == "optimal,time limit reached" and row["re_solves"] == 1

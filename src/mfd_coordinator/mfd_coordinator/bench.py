@@ -202,8 +202,9 @@ def _summary(name, grid, horizon, route, out):
             total_s=round(med("total_s"), 3),
             iterations=int(med("iterations")),
         )
-    if rows:
-        row["objective"] = round(float(np.median([r["objective"] for r in rows])), 4)
+    solved = [r["objective"] for r in rows if np.isfinite(r["objective"])]  # time-outs have none
+    if solved:
+        row["objective"] = round(float(np.median(solved)), 4)
     row["re_solves"] = len(rest)
     if "peak_mb" in out:
         row["peak_mb"] = round(out["peak_mb"], 0)
