@@ -34,7 +34,7 @@ from mfd_sim.network import grid_network_dict, load_network, network_from_dict
 from mfd_sim.plant import Plant, empty_state
 from netfactory import line_dict, net_dict, single_dict
 
-ROUTES = ("highs", "highs-ipm", "clarabel")
+ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer")
 G0 = [{"name": "g0", "charging_steps": 0, "share": 1.0}]
 EV2 = [  # one EV group charging for tau = 2 steps
     {"name": "g0", "charging_steps": 0, "share": 0.5},

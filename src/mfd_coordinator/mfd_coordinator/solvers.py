@@ -11,7 +11,9 @@ values (about a millisecond) to get the conic data ``A x + s = b`` with
   when a warm start stalls (``warm_budget_s``), the interior point finishes
   the solve with crossover, and its optimal basis seeds the next warm start;
 * ``highs-ipm``: HiGHS interior point on the same model, cold every time;
-* ``clarabel``: Clarabel on the extracted data (``clarabel.DefaultSolver``);
+* ``clarabel``: Clarabel on the extracted data (``clarabel.DefaultSolver``),
+  its linear solver chosen by Clarabel (``direct_solve_method = "auto"``);
+  ``clarabel-qdldl`` / ``clarabel-faer`` name that linear solver;
 * ``cvxpy-clarabel`` / ``cvxpy-highs``: the plain ``problem.solve`` routes.
 
 Every route returns a `SolveResult` with the variables as arrays and a
@@ -30,7 +32,7 @@ import scipy.sparse as sp
 from .problem import CoordinatorProblem, LPParameters
 
 IPM = "ipx"  # HiGHS's interior point, named explicitly
-ROUTES = ("highs", "highs-ipm", "clarabel", "cvxpy-clarabel", "cvxpy-highs")
+ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "cvxpy-clarabel", "cvxpy-highs")
 
 
 @dataclass(frozen=True)
@@ -147,8 +149,8 @@ class LPSolver:
             if route.startswith("cvxpy-"):
                 return self._solve_cvxpy(route, t0)
             data = self._problem_data()
-            if route == "clarabel":
-                return self._solve_clarabel(data, t0)
+            if route.startswith("clarabel"):
+                return self._solve_clarabel(data, t0, route.partition("-")[2] or "auto")
             if route == "highs-ipm":
                 return self._solve_highs(data, t0, warm=False, limit=self.settings.time_limit_s)
             budget = min(self.settings.warm_budget_s, self.settings.time_limit_s)
@@ -238,7 +240,7 @@ class LPSolver:
                 self._highs = h
         return res
 
-    def _solve_clarabel(self, data, t0) -> SolveResult:
+    def _solve_clarabel(self, data, t0, direct_solve_method: str) -> SolveResult:
         import clarabel
 
         A = self._A_csc
@@ -246,6 +248,7 @@ class LPSolver:
         cones = [clarabel.ZeroConeT(self._z), clarabel.NonnegativeConeT(A.shape[0] - self._z)]
         st = clarabel.DefaultSettings()
         st.verbose = False
+        st.direct_solve_method = direct_solve_method
         st.time_limit = float(self.settings.time_limit_s)
         st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = self.settings.tolerance
         t1 = time.perf_counter()
