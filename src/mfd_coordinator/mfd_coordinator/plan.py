@@ -71,9 +71,7 @@ class PlannedCommands(Sequence):
     def __len__(self) -> int:
         return len(self._shares["admission"])
 
-    def __getitem__(self, j):
-        if isinstance(j, slice):
-            return [self[i] for i in range(*j.indices(len(self)))]
+    def __getitem__(self, j: int) -> PlantCommand:
         if j < 0:
             j += len(self)
         if not 0 <= j < len(self):
