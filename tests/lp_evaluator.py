@@ -75,6 +75,24 @@ def next_hops(net) -> np.ndarray:
     return hop
 
 
+def free_flow_steps(net) -> np.ndarray:
+    """(R, D) least steps from region r to leaving at destination d at free flow.
+
+    Each region on the path, r and d included, takes L / (v_f T_s) steps
+    (MODEL.md section 4, the terminal cost-to-go). Written again here
+    (Floyd-Warshall on region weights) rather than taken from mfd_sim.
+    """
+    R = net.n_regions
+    cross = net.length_km * net.rho_c / (net.q_c * net.ts_h)  # L / (v_f T_s)
+    dist = np.full((R, R), np.inf)
+    np.fill_diagonal(dist, cross)
+    for a, b in net.edges:
+        dist[a, b] = cross[a] + cross[b]
+    for k in range(R):
+        dist = np.minimum(dist, dist[:, k : k + 1] + dist[k : k + 1, :] - cross[k])
+    return dist[:, net.destinations]
+
+
 def _boundary_law(rho, rho_j, b_max, alpha):
     """B(rho) of MODEL.md section 2, veh/h (0 beyond jam density)."""
     falling = b_max / (1.0 - alpha) * (1.0 - rho / rho_j)
@@ -91,6 +109,7 @@ def check_plan(
     wdm_buffer_weight: float = 1000.0,
     transfer_cost: float = 0.0,
     held_release_weight: float = 1e6,
+    terminal_cost: bool = True,
     rtol: float = 1e-6,
 ) -> Report:
     """Check an LP solution against MODEL.md; returns a `Report` (see `.failures`).
@@ -156,6 +175,11 @@ def check_plan(
     rep.add("MFD free flow per layer", out - (v_f * ts / L)[None, :, None, None] * n_at)
     rep.add("MFD free flow, region", out.sum(axis=(2, 3)) - v_f * rho_at * ts)
     rep.add("MFD congested branch", out.sum(axis=(2, 3)) - (net.q_c - w * (rho_at - net.rho_c)) * ts)
+    # step 0: one speed per region, each layer sends at most its share of the MFD outflow
+    rho0 = n0.sum(axis=(1, 2)) / L
+    mfd0 = np.minimum(v_f * rho0, net.q_c - w * (rho0 - net.rho_c)) * ts
+    share0 = np.divide(mfd0, n0.sum(axis=(1, 2)), out=np.zeros(R), where=n0.sum(axis=(1, 2)) > 0)
+    rep.add("step 0 within the plant's sending flow", out[0] - n0 * np.minimum(share0, 1.0)[:, None, None])
 
     # -- boundary capacity into the receiving region
     j = net.edges[:, 1]
@@ -248,6 +272,21 @@ def check_plan(
         tau = int(net.charging_steps[l])
         beyond = np.maximum(0, np.arange(H) + tau - H)
         J += float((conn[..., l - 1].sum(axis=(1, 2)) * beyond).sum())
+    if terminal_cost:
+        # every vehicle left at the end is counted again until it exits: T - 1 more
+        # times if it needs T steps at free flow; an EV not yet connected first
+        # charges (tau, then T counted steps of travel); a buffered vehicle enters
+        # first (T); an EV released at step H or later: T from its release on
+        T = free_flow_steps(net)
+        T = np.where(np.isfinite(T), T, 1.0)
+        tau = net.charging_steps.astype(float)
+        J += float((n[-1, :, :, 0] * (T - 1.0)).sum())
+        J += float((n[-1, :, :, 1:] * (T[:, :, None] + tau[None, None, 1:])).sum())
+        J += float((buf[-1] * (T[net.origins][:, :, None] + tau[None, None, :])).sum())
+        J += float((que[-1] * (T[:, :, None] + tau[None, None, 1:])).sum())
+        for l in range(1, G):
+            late = np.arange(H) + int(net.charging_steps[l]) >= H
+            J += float((conn[late, :, :, l - 1] * T[None]).sum())
     if strategy == "wdm":
         J += wdm_buffer_weight * float(buf.sum())
     if fulfilment == "penalty":

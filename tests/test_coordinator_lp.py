@@ -24,12 +24,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lp_evaluator import check_plan, next_hops
-from mfd_coordinator.plan import ZERO_FLOW, plan_commands
+from mfd_coordinator.plan import ZERO_FLOW, plan_commands, planned_commands
 from mfd_coordinator.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
 from mfd_coordinator.solvers import LPSolver, SolverSettings
 from mfd_coordinator.state_io import lp_parameters
-from mfd_sim.command import default_command, validate_command
-from mfd_sim.model import demand_series, shortest_path_next_hop
+from mfd_sim.command import default_command, outflow_share_sum, validate_command
+from mfd_sim.model import demand_series, sending_flow, shortest_path_next_hop
 from mfd_sim.network import grid_network_dict, load_network, network_from_dict
 from mfd_sim.plant import Plant, empty_state
 from netfactory import line_dict, net_dict, single_dict
@@ -48,7 +48,7 @@ def solve(net, state, H, forecast=None, route="highs", **problem_kw):
     cpb = build_problem(net, ProblemSettings(horizon=H, **problem_kw))
     lay = cpb.layout
     f = np.zeros((H, lay.O, lay.D, lay.G)) if forecast is None else forecast
-    par = lp_parameters(lay, state, f, H)
+    par = lp_parameters(net, lay, state, f, H)
     res = LPSolver(cpb, SolverSettings(route=route)).solve(par)
     return res, par, cpb
 
@@ -119,12 +119,15 @@ def test_one_region_vehicles_exit_at_the_mfd_rate(route):
     # rho = 10 <= rho_c: the free-flow bound 0.6 n binds (the congested one allows
     # 23.4 - 1.8 = 21.6).  Exiting as fast as possible is optimal (every vehicle
     # still present costs one vehicle-step), so n(k) = 10 * 0.4^(k+1) after step k:
-    # J = 10 (0.4 + 0.16 + 0.064 + 0.0256 + 0.01024) = 6.5984 over H = 5.
+    # J = 10 (0.4 + 0.16 + 0.064 + 0.0256 + 0.01024) = 6.5984 over H = 5, plus the
+    # terminal cost of the 0.1024 left: they need 1/0.6 steps to exit at free flow,
+    # so are counted 1/0.6 - 1 = 2/3 more times (0.4/0.6: the same geometric sum)
+    # -> J = 6.5984 + 0.068267.
     net = network_from_dict(single_dict(groups=G0))
     s = state_with(net, n=np.full((1, 1, 1), 10.0))
     res, par, _ = solve(net, s, 5, route=route)
     assert res.ok, res.status
-    assert res.objective == pytest.approx(6.5984, rel=1e-6)
+    assert res.objective == pytest.approx(6.5984 + 0.1024 * 2 / 3, rel=1e-6)
     np.testing.assert_allclose(res.values["exit"][:, 0], 10 * 0.6 * 0.4 ** np.arange(5), atol=1e-5)
     assert_evaluator_agrees(net, par, res)
 
@@ -136,13 +139,13 @@ def test_one_region_entry_capacity_holds_demand_in_the_buffer(route):
     # step 0: admit 20, nothing to exit yet (n(0) = 0 at the start): n 20, buffer 10 -> 30
     # step 1: admit 10, exit 0.6*20 = 12 (congested bound 23.4 - 3.6 = 19.8): n 18 -> 18
     # step 2: exit 10.8 -> n 7.2;  step 3: exit 4.32 -> n 2.88
-    # J = 30 + 18 + 7.2 + 2.88 = 58.08
+    # J = 30 + 18 + 7.2 + 2.88 = 58.08, plus the terminal 2.88 * 2/3 = 1.92 -> 60.0
     net = network_from_dict(single_dict(groups=G0))
     f = np.zeros((4, 1, 1, 1))
     f[0] = 30.0
     res, par, _ = solve(net, empty_state(net), 4, forecast=f, route=route)
     assert res.ok, res.status
-    assert res.objective == pytest.approx(58.08, rel=1e-6)
+    assert res.objective == pytest.approx(60.0, rel=1e-6)
     np.testing.assert_allclose(res.values["admit"][:, 0], [20, 10, 0, 0], atol=1e-5)
     assert_evaluator_agrees(net, par, res)
 
@@ -157,13 +160,15 @@ def test_two_region_line_boundary_capacity_binds(route):
     # step 1: x min(12, 10) = 10, e 6 -> n = (10, 14)     sum 24
     # step 2: x 6, e 8.4              -> n = (4, 11.6)    sum 15.6
     # step 3: x 2.4, e 6.96           -> n = (1.6, 7.04)  sum 8.64
-    # J = 78.24 (moving faster is impossible, exiting later never helps).
+    # J = 78.24 (moving faster is impossible, exiting later never helps), plus the
+    # terminal: 1.6 vehicles must cross 1 and 2 (2/0.6 steps), 7.04 cross 2 (1/0.6
+    # steps), each counted that minus one more times: 1.6 * 7/3 + 7.04 * 2/3 = 8.4267.
     net = network_from_dict(line_dict(2, groups=G0, region={"b_max": 1000.0}))
     n = np.zeros((2, 1, 1))
     n[0, 0, 0] = 30.0
     res, par, _ = solve(net, state_with(net, n=n), 4, route=route)
     assert res.ok, res.status
-    assert res.objective == pytest.approx(78.24, rel=1e-6)
+    assert res.objective == pytest.approx(78.24 + 1.6 * 7 / 3 + 7.04 * 2 / 3, rel=1e-6)
     np.testing.assert_allclose(res.values["exit"][:, 0], [0, 6, 8.4, 6.96], atol=1e-5)
     np.testing.assert_allclose(res.values["transfer"][:3, 0], [10, 10, 6], atol=1e-5)  # edge 1->2
     assert_evaluator_agrees(net, par, res)
@@ -188,12 +193,15 @@ def ev_single():
 # step 5: they exit                                                     -> 0
 # J(H = 6) = 4+4+4+2+2+0 = 16;  J(H = 3) = 12 (all 4 connected by step 2)
 # plus the charging past the horizon: the 2 connected at step 2 charge through
-# step 2 + tau = 4, one step past H = 3 each -> J(H = 3) = 14.
+# step 2 + tau = 4, one step past H = 3 each -> 14; and the terminal cost (a
+# region is crossed in one step): the 2 released at step 2 exit during step 3,
+# never counted again; the 2 on chargers until step 4 are counted once after
+# their release -> J(H = 3) = 14 + 2 = 16.  With H = 6 nobody is left: 16.
 # An EV may not exit before it has charged and the chargers bound the
 # connections, so nothing does better.
 @pytest.mark.parametrize("route", ROUTES)
 @pytest.mark.parametrize("fulfilment", ["penalty", "hard"])
-@pytest.mark.parametrize("H, expected", [(6, 16.0), (3, 14.0)])
+@pytest.mark.parametrize("H, expected", [(6, 16.0), (3, 16.0)])
 def test_ev_must_charge_before_exit_charger_capacity_binds(route, fulfilment, H, expected):
     net, s = ev_single()
     res, par, _ = solve(net, s, H, route=route, fulfilment=fulfilment)
@@ -207,12 +215,15 @@ def test_ev_must_charge_before_exit_charger_capacity_binds(route, fulfilment, H,
 @pytest.mark.parametrize("route", ROUTES)
 def test_ev_short_horizon_penalty_and_hard_infeasible(route):
     # H = 2: only 2 of the 4 EVs can be connected (chargers full until step 2).
-    # penalty: J = 4 + 4 vehicle-steps + weight * 2 unfulfilled = 8 + 10*2 = 28;
+    # penalty: J = 4 + 4 vehicle-steps + weight * 2 unfulfilled = 8 + 10*2 = 28, plus
+    # the terminal cost: the 2 connected (released at step 2 = H) are counted once
+    # after release, the 2 queued for their whole charge and that step, 2 * (2 + 1):
+    # J = 28 + 2 + 6 = 36;
     # hard: S^d(T) = S^c(T) cannot hold -> a failed status, never an exception.
     net, s = ev_single()
     res, par, _ = solve(net, s, 2, route=route, unfulfilled_weight=10.0)
     assert res.ok, res.status
-    assert res.objective == pytest.approx(28.0, rel=1e-6)
+    assert res.objective == pytest.approx(36.0, rel=1e-6)
     assert_evaluator_agrees(net, par, res, unfulfilled_weight=10.0)
     res, _, _ = solve(net, s, 2, route=route, fulfilment="hard")
     assert not res.ok and "infeasible" in res.status
@@ -232,13 +243,15 @@ def test_three_region_line_ev_charges_in_the_middle(route, fulfilment):
     # step 5: first exits; second released                               1
     # step 6: second crosses 2 -> 3                                      1
     # step 7: second exits                                               0
-    # J(H = 8) = 2*5 + 1 + 1 = 12.  H = 5 (both connected by step 3): J = 10.
+    # J(H = 8) = 2*5 + 1 + 1 = 12.  H = 5 (both connected by step 3): J = 10 in
+    # the horizon, plus the terminal cost: the first is in 3 and exits in step 5 (0),
+    # the second, released at step 5 = H, is counted in 2 and in 3: J = 10 + 2.
     regions = {1: {"chargers": 0.0}, 2: {"chargers": 1.0}, 3: {"chargers": 0.0}}
     net = network_from_dict(line_dict(3, groups=EV2, sampling_time_s=60, regions=regions))
     n = np.zeros((3, 1, 2))
     n[0, 0, 1] = 2.0
     s = state_with(net, n=n)
-    for H, expected in ((8, 12.0), (5, 10.0)):
+    for H, expected in ((8, 12.0), (5, 12.0)):
         res, par, _ = solve(net, s, H, route=route, fulfilment=fulfilment)
         assert res.ok, res.status
         assert res.objective == pytest.approx(expected, rel=1e-6)
@@ -258,7 +271,8 @@ def test_release_into_a_full_region_is_held_on_the_charger(route):
     # more step; the LP does the same at a cost of `held_release_weight` per step.
     # step 0: exit 0.6, release 2.6, hold 0.4 -> n 130, chargers 0.4
     # steps 1, 2: the region is at jam, Q = 0: nothing moves, the 0.4 stay held
-    # J = 3*(130 + 0.4) + 1e6 * 3*0.4 = 391.2 + 1.2e6 (holding more only costs more)
+    # J = 3*(130 + 0.4) + 1e6 * 3*0.4 = 391.2 + 1.2e6 (holding more only costs more);
+    # the 130 group-0 vehicles are at their destination (terminal cost T - 1 = 0)
     net = network_from_dict(single_dict(groups=EV2, sampling_time_s=60))
     n = np.zeros((1, 1, 2))
     n[0, 0, 0] = 128.0
@@ -401,32 +415,108 @@ def test_evaluator_shortest_paths_match_the_plant():
 # ------------------------------------------------------------------ plans -> commands
 
 
-def test_zero_flow_layers_take_the_default_shares(loaded_default):
-    net, sc, s = loaded_default
-    H = 5
-    res, par, cpb = solve(net, s, H, forecast=demand_series(net, sc, s.step, H))
+@pytest.fixture(scope="module")
+def congested_default():
+    """The 16-region case after 45 steps of heavy demand without control: regions past rho_c."""
+    net = load_network()
+    sc = net.scenario("heavy")
+    plant = Plant(net, sc)
+    for _ in range(45):
+        plant.step()
+    s = plant.state
+    assert (s.n.sum(axis=(1, 2)) / net.length_km > net.rho_c).sum() >= 2  # congested regions
+    return net, sc, s
+
+
+def _outflow(lay, values):
+    return (values["transfer"] @ lay.edge_out.T + values["to_station"] @ lay.ev_to_layer.T
+            + values["exit"] @ lay.exit_to_layer.T)
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_the_plant_executes_the_first_planned_step(congested_default, strategy):
+    # From the same state, the plant under the plan's first command reaches the
+    # plan's first predicted state: per layer, buffers and queues, within 1e-6
+    # relative, with congested regions and vehicles held by the command.
+    net, sc, s = congested_default
+    H = 6
+    f = demand_series(net, sc, s.step, H)
+    res, par, cpb = solve(net, s, H, forecast=f, strategy=strategy, transfer_cost=1e-3)
+    assert res.ok, res.status
     lay = cpb.layout
-    cmds = plan_commands(net, lay, res.values, par)
-    d = default_command(net)
-    x = res.values["transfer"]
-    out = x @ lay.edge_out.T + res.values["to_station"] @ lay.ev_to_layer.T + res.values["exit"] @ lay.exit_to_layer.T
-    for k, c in enumerate(cmds):
-        zero = (out[k] <= ZERO_FLOW).reshape(lay.R, lay.D, lay.G)
-        assert zero.any()  # the default case always has empty layers
-        np.testing.assert_array_equal(c.charge[zero], d.charge[zero])
-        zero_e = zero[net.edges[:, 0]]
-        np.testing.assert_array_equal(c.route[zero_e], d.route[zero_e])
+    held = sending_flow(net, s.n).reshape(-1) - _outflow(lay, res.values)[0]
+    assert held.sum() > 1.0  # the plan holds vehicles in their regions
+    # (wdm's command admits all the origin can take, by MODEL.md's definition of the
+    # strategy; here its plan's own admissions are applied, to compare like with like)
+    cmd = plan_commands(net, lay, res.values, par, steps=1)[0]
+    plant = Plant(net, state=s)
+    rec = plant.step(cmd, demand=f[0])
+    assert rec.metered == pytest.approx(held.sum(), rel=1e-6, abs=1e-6)
+    scale = s.vehicles_present()
+    got = plant.state
+    np.testing.assert_allclose(got.n.reshape(-1), res.values["n"][0], rtol=1e-6, atol=1e-6 * scale)
+    np.testing.assert_allclose(got.buffer.reshape(-1), res.values["buffer"][0], rtol=1e-6, atol=1e-6 * scale)
+    np.testing.assert_allclose(got.queue.reshape(-1)[lay.ev_layers], res.values["queue"][0], rtol=1e-6,
+                               atol=1e-6 * scale)
 
 
-def test_commands_of_an_empty_network_are_the_default_command():
+def test_shares_are_planned_flows_over_the_sending_flow(congested_default):
+    net, sc, s = congested_default
+    H = 4
+    res, par, cpb = solve(net, s, H, forecast=demand_series(net, sc, s.step, H), transfer_cost=1e-3)
+    lay = cpb.layout
+    cmd = plan_commands(net, lay, res.values, par, steps=1)[0]
+    send = sending_flow(net, s.n).reshape(-1)
+    x0 = np.maximum(res.values["transfer"][0], 0.0)
+    np.testing.assert_allclose(cmd.route.reshape(-1) * send[lay.edge_layer_src], x0, atol=1e-6)
+    ch0 = np.maximum(res.values["to_station"][0], 0.0)
+    np.testing.assert_allclose(cmd.charge.reshape(-1)[lay.ev_layers] * send[lay.ev_layers], ch0, atol=1e-6)
+    # a layer the plan does not move at all is held: no share falls back to the shortest path
+    still = (send > 1e-3) & (_outflow(lay, res.values)[0] <= ZERO_FLOW)
+    assert still.any()
+    total = outflow_share_sum(net, cmd).reshape(-1)
+    np.testing.assert_array_equal(total[still], 0.0)
+
+
+def test_later_steps_take_shares_of_the_predicted_or_the_measured_state(congested_default):
+    net, sc, s = congested_default
+    H = 4
+    res, par, cpb = solve(net, s, H, forecast=demand_series(net, sc, s.step, H), transfer_cost=1e-3)
+    lay = cpb.layout
+    predicted = planned_commands(net, lay, res.values, par, execution="predicted")
+    measured = planned_commands(net, lay, res.values, par, execution="measured")
+    # step 1 against the predicted state: planned flow / S at the predicted n(0)
+    n_pred = res.values["n"][0].reshape(s.n.shape)
+    send1 = sending_flow(net, n_pred).reshape(-1)
+    x1 = np.maximum(res.values["transfer"][1], 0.0)
+    ok = send1[lay.edge_layer_src] > 1e-3
+    fits = x1 <= send1[lay.edge_layer_src] * (1 + 1e-9)  # not scaled down (plan within S)
+    got = predicted.command(1, s).route.reshape(-1) * send1[lay.edge_layer_src]
+    np.testing.assert_allclose(got[ok & fits], x1[ok & fits], atol=1e-6)
+    # against a measured state with twice the vehicles: the same planned vehicles
+    # (min(plan, what is there)), so half the share where the plan fits
+    s2 = s.copy()
+    s2.n = n_pred * 2.0
+    send2 = sending_flow(net, s2.n).reshape(-1)
+    got2 = measured.command(1, s2).route.reshape(-1) * send2[lay.edge_layer_src]
+    fits2 = x1 <= send2[lay.edge_layer_src] * (1 + 1e-9)
+    np.testing.assert_allclose(got2[ok & fits2], x1[ok & fits2], atol=1e-6)
+    # step 0 is the same either way: the measured state is the plan's own
+    for a, b in zip(predicted[0].arrays(), measured.command(0, s).arrays()):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_commands_of_an_empty_network_hold_nothing_back_that_exists():
     net = load_network()
     res, par, cpb = solve(net, empty_state(net), 3)
     assert res.ok
-    d = default_command(net)
     for c in plan_commands(net, cpb.layout, res.values, par):
         validate_command(net, c)
-        for a, b in zip(c.arrays(), d.arrays()):
-            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(c.admission, 1.0)  # nothing waits: admit all
+        np.testing.assert_array_equal(c.queue_release, 1.0)
+    plant = Plant(net, state=empty_state(net))
+    plant.step(plan_commands(net, cpb.layout, res.values, par)[0])
+    assert plant.state.vehicles_present() == 0.0
 
 
 @settings(max_examples=40, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -450,7 +540,7 @@ def test_plan_commands_always_valid_for_any_nonnegative_plan(seed, zero_frac, ti
         a[rng.random(var.shape) < 0.2] = tiny
         a[rng.random(var.shape) < 0.05] = -1e-9
         values[name] = a
-    par = lp_parameters(lay, empty_state(net), rng.exponential(1.0, (H, lay.O, lay.D, lay.G)) * (rng.random() < 0.5), H)
+    par = lp_parameters(net, lay, empty_state(net), rng.exponential(1.0, (H, lay.O, lay.D, lay.G)) * (rng.random() < 0.5), H)
     for c in plan_commands(net, lay, values, par, admit_all=bool(seed % 2)):
         validate_command(net, c)
         assert all(np.isfinite(a).all() for a in c.arrays())
@@ -514,7 +604,7 @@ def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, s
     s.ev_requested = float(s.n[:, :, 1:].sum() + s.buffer[:, :, 1:].sum() + s.queue.sum() + s.release.sum())
     s.connected = float(s.release.sum())
     forecast = rng.exponential(1.0, (H, len(net.origins), len(net.destinations), net.n_groups))
-    par = lp_parameters(cpb.layout, s, forecast, H)
+    par = lp_parameters(net, cpb.layout, s, forecast, H)
     res = lp.solve(par)
     assert res.ok, res.status
     rep = check_plan(net, par, res.values, strategy=strategy, transfer_cost=1e-3)

@@ -14,6 +14,7 @@ import pytest
 
 from mfd_sim.command import default_command, outflow_share_sum, validate_command
 from mfd_sim.metrics import summarise, trajectory_arrays
+from mfd_sim.model import sending_flow
 from mfd_sim.network import load_network, network_from_dict
 from mfd_sim.plant import InvariantViolation, Plant, empty_state
 from mfd_sim.runner import run_plant
@@ -522,12 +523,70 @@ def test_command_group0_charging(line_net):
     _expect_command_error(line_net, cmd, "command.charge: group 0")
 
 
-def test_command_shares_not_summing_to_one(line_net):
+def test_command_shares_summing_to_more_than_one(line_net):
     cmd = default_command(line_net)
-    cmd.route[edge_index(line_net, 2, 3), 0, 0] = 0.6  # region 2, group 0: 0.6 only
+    cmd.route[edge_index(line_net, 2, 1), 0, 0] = 0.6  # region 2, group 0: 1 (to 3) + 0.6
     _expect_command_error(
-        line_net, cmd, "command.route: outflow shares of region 2, destination 3, group 0 sum to 0.6"
+        line_net, cmd, "command.route: outflow shares of region 2, destination 3, group 0 sum to 1.6, more than 1"
     )
+
+
+# --------------------------------------------------------------------- perimeter metering
+
+
+def test_metering_holds_the_rest_of_the_sending_flow_in_its_region():
+    net = network_from_dict(line_dict(2, groups=[G0]))
+    n = np.zeros((2, 1, 1))
+    n[0, 0, 0] = 20.0  # region 1, heading for 2
+    plant = plant_with(net, n=n)
+    cmd = default_command(net)
+    cmd.route[edge_index(net, 1, 2), 0, 0] = 0.25
+    rec = plant.step(cmd)
+    # rho 20: Q = 1200 veh/h -> S = 12 veh (T_s = 0.01 h); a quarter, 3, crosses,
+    # 9 are held and stay in region 1 with the 8 that were not sending this step
+    assert rec.transferred == pytest.approx(3.0)
+    assert rec.metered == pytest.approx(9.0)
+    np.testing.assert_allclose(plant.state.n[:, 0, 0], [17.0, 3.0])
+    assert rec.conservation_rel_error < 1e-12
+
+
+def test_metering_in_a_congested_region_shares_by_density_then_holds():
+    net = network_from_dict(line_dict(2, groups=ev_groups()))
+    n = np.zeros((2, 1, 2))
+    n[0, 0, 0] = 60.0
+    n[0, 0, 1] = 20.0
+    plant = plant_with(net, n=n)
+    cmd = default_command(net)
+    cmd.route[edge_index(net, 1, 2), 0, 0] = 0.5  # half of group 0's sending flow crosses
+    cmd.charge[0, 0, 1] = 0.0  # the EVs are held too
+    rec = plant.step(cmd)
+    # rho 80: Q = 900 veh/h -> 9 veh; S = 6.75 (group 0), 2.25 (EVs); 3.375 cross,
+    # 3.375 + 2.25 are held
+    assert rec.transferred == pytest.approx(3.375)
+    assert rec.connected == 0.0
+    assert rec.metered == pytest.approx(3.375 + 2.25)
+    np.testing.assert_allclose(plant.state.n[0, 0], [60.0 - 3.375, 20.0])
+    np.testing.assert_allclose(plant.state.n[1, 0], [3.375, 0.0])
+
+
+def test_a_command_that_sends_nothing_holds_everyone():
+    net = network_from_dict(line_dict(3, groups=ev_groups()))
+    n = np.zeros((3, 1, 2))
+    n[:, 0, :] = [[10.0, 5.0], [20.0, 5.0], [30.0, 5.0]]
+    plant = plant_with(net, n=n)
+    cmd = default_command(net)
+    cmd.route[...] = 0.0
+    cmd.charge[...] = 0.0
+    cmd.exit[...] = 0.0
+    cmd.admission[...] = 0.0
+    rec = plant.step(cmd)
+    np.testing.assert_allclose(plant.state.n, n)
+    assert rec.transferred == rec.exited == rec.connected == rec.admitted == 0.0
+    assert rec.metered == pytest.approx(sending_flow(net, n).sum())
+
+
+def test_the_default_command_holds_nothing(line_net):
+    np.testing.assert_allclose(outflow_share_sum(line_net, default_command(line_net)), 1.0)
 
 
 def test_command_within_tolerance_cannot_break_the_plant():

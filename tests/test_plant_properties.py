@@ -81,7 +81,11 @@ def networks(draw, min_groups=1):
 
 
 def random_command(net, rng) -> PlantCommand:
-    """Random non-negative shares, normalised per (r, d, l) over edges + charge + exit."""
+    """Random non-negative shares per (r, d, l) over edges + charge + exit, summing to at most 1.
+
+    Some layers send all of their sending flow, some hold a random part of it
+    (perimeter metering), some hold all of it.
+    """
     R, D, G, E, O = (
         net.n_regions,
         len(net.destinations),
@@ -108,10 +112,11 @@ def random_command(net, rng) -> PlantCommand:
     cmd.route += dflt.route * none[net.edges[:, 0]]
     cmd.charge += dflt.charge * none
     cmd.exit += dflt.exit * none[net.destinations, np.arange(D), 0]
-    total = outflow_share_sum(net, cmd)
-    cmd.route /= total[net.edges[:, 0]]
-    cmd.charge /= total
-    cmd.exit /= total[net.destinations, np.arange(D), 0]
+    sent = rng.choice([1.0, 1.0, rng.random(), 0.0], size=(R, D, G))  # the part not held
+    scale = sent / outflow_share_sum(net, cmd)
+    cmd.route *= scale[net.edges[:, 0]]
+    cmd.charge *= scale
+    cmd.exit *= scale[net.destinations, np.arange(D), 0]
     return cmd
 
 

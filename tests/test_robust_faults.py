@@ -186,7 +186,7 @@ def test_whatever_the_solver_returns_the_plant_applies_bounded_shares(setup, coo
         validate_command(net, cmd)
         for a in cmd.arrays():
             assert np.isfinite(a).all() and (a >= 0).all() and (a <= 1).all()
-        np.testing.assert_allclose(outflow_share_sum(net, cmd), 1.0, rtol=0, atol=1e-12)
+        assert (outflow_share_sum(net, cmd) <= 1.0 + 1e-12).all()  # never more than a layer sends
         before = plant.state.requested
         rec = plant.step(cmd)  # raises InvariantViolation on any physical breach
         assert rec.conservation_rel_error <= 1e-9 and (rec.density <= net.rho_j + 1e-9).all()

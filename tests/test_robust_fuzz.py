@@ -349,13 +349,10 @@ def hostile(draw, kind: str, base: dict, step: int | None = None, network: str =
         obj["valid_until_step"] = obj["valid_from_step"] - 1 - draw(st.integers(0, 10**6)) % obj["valid_from_step"]
         return Hostile(cat, "valid_until_step", dumps(obj))
     # semantic: decodes, but the plant cannot apply it
-    how = draw(st.sampled_from(["route-sum", "exit-sum", "charge-group0"]))
-    if how == "route-sum":
-        factor = draw(st.floats(0.0, 0.9))
-        obj["route"] = [[[v * factor for v in g] for g in d] for d in obj["route"]]
-        return Hostile(cat, "command.", dumps(obj))
-    if how == "exit-sum":
-        obj["exit"][draw(st.integers(0, len(obj["exit"]) - 1))] = draw(st.floats(0.0, 0.9))
+    how = draw(st.sampled_from(["route-sum", "charge-group0"]))
+    if how == "route-sum":  # every share raised toward 1: each layer then sends more than it has
+        lift = draw(st.floats(0.5, 1.0))
+        obj["route"] = [[[v + lift * (1.0 - v) for v in g] for g in d] for d in obj["route"]]
         return Hostile(cat, "command.", dumps(obj))
     r, d = draw(st.integers(0, len(obj["charge"]) - 1)), draw(st.integers(0, len(obj["charge"][0]) - 1))
     obj["charge"][r][d][0] = draw(st.floats(0.01, 1.0))

@@ -162,7 +162,7 @@ def test_bad_messages_are_logged_and_the_run_goes_on(ros, tmp_path, reference):
     bad_commands = [
         "not json", json.dumps({"schema": "mfd/command@2"}), json.dumps({**good, "route": [[0.5]]}),
         json.dumps({**good, "exit": [float("nan")] * 4}).replace("NaN", "1e999"),
-        json.dumps({**good, "exit": [0.0] * 4}),  # decodes, but outflow shares no longer sum to 1
+        json.dumps({**good, "route": np.ones_like(good["route"]).tolist()}),  # decodes, but shares sum to more than 1
         json.dumps({**good, "network": "other"}),
     ]
     bad_inputs = ["", "[]", json.dumps({"schema": "mfd/state@1", "step": -1})]

@@ -45,8 +45,8 @@ def test_holder_applies_latest_valid_command_then_default():
 def test_holder_refuses_commands_the_plant_cannot_apply():
     h = CommandHolder(NET, DIMS)
     bad = default_command(NET)
-    bad.exit[:] = 0.5  # group-0 outflow of destinations no longer sums to 1
-    with pytest.raises(ValueError, match="sum to"):
+    bad.route[:, :, 0] = 1.0  # group 0 sent over every boundary at once: shares sum to more than 1
+    with pytest.raises(ValueError, match="more than 1"):
         h.offer(_cmd_text(bad, 0))
     with pytest.raises(MessageError, match="message: invalid JSON"):
         h.offer("{not json")

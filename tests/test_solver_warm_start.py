@@ -23,7 +23,7 @@ def case():
         plant.step()
         states.append(plant.state.copy())
     cpb = build_problem(net, ProblemSettings(horizon=H))
-    values = [lp_parameters(cpb.layout, st, demand_series(net, sc, st.step, H), H) for st in states]
+    values = [lp_parameters(net, cpb.layout, st, demand_series(net, sc, st.step, H), H) for st in states]
     return cpb, values
 
 

@@ -68,7 +68,7 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
             if naive and i > 0:
                 cpb = build_problem(net, settings)
                 lp = LPSolver(cpb, solver_settings)
-            values = lp_parameters(cpb.layout, st, demand_series(net, sc, st.step, horizon), horizon)
+            values = lp_parameters(net, cpb.layout, st, demand_series(net, sc, st.step, horizon), horizon)
             res = lp.solve(values)
             t1 = time.perf_counter()
             if res.ok:

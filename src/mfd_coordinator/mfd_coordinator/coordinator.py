@@ -25,7 +25,7 @@ from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
 from mfd_sim.runner import run_is_over
 
-from .plan import Plan, planned_commands
+from .plan import EXECUTIONS, Plan, planned_commands
 from .problem import ProblemSettings, build_problem
 from .solvers import LPSolver, SolverSettings
 from .state_io import lp_parameters
@@ -40,6 +40,8 @@ class StepStatus:
     setup_time_s: float = 0.0
     iterations: int = 0
     objective: float = float("nan")
+    # (R,) vehicles per region the plan in force predicts after this step; None without a plan
+    predicted: np.ndarray | None = None
 
 
 class Coordinator:
@@ -51,12 +53,17 @@ class Coordinator:
         control_period: int = 1,
         solver: SolverSettings | None = None,
         problem: ProblemSettings | None = None,
+        execution: str = "predicted",
     ):
         if control_period < 1:
             raise ValueError(f"control_period: must be a positive whole number of steps, got {control_period!r}")
         self.net = net
         self.settings = problem or ProblemSettings(horizon=horizon, strategy=strategy)
         self.control_period = control_period
+        if execution not in EXECUTIONS:
+            raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
+        # the basis of a held plan's shares (plan.py): its predicted states or the measured ones
+        self.execution = execution
         t = time.perf_counter()
         self.cpb = build_problem(net, self.settings)
         self.lp = LPSolver(self.cpb, solver)
@@ -72,42 +79,44 @@ class Coordinator:
 
     def solve(self, state: PlantState, forecast: np.ndarray) -> tuple[Plan | None, StepStatus]:
         """Solve from `state`; returns the new plan (None on failure) and the status."""
-        values = lp_parameters(self.cpb.layout, state, forecast, self.horizon)
+        values = lp_parameters(self.net, self.cpb.layout, state, forecast, self.horizon)
         res = self.lp.solve(values)
         st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations, res.objective)
         if not res.ok:
             return None, st
         try:
             cmds = planned_commands(
-                self.net, self.cpb.layout, res.values, values, admit_all=self.settings.strategy == "wdm"
+                self.net, self.cpb.layout, res.values, values,
+                admit_all=self.settings.strategy == "wdm", execution=self.execution,
             )
         except ValueError as err:  # a plan that cannot be turned into a valid command is a failure
             st.solver_status = f"bad plan: {err}"
             return None, st
-        lay = self.cpb.layout
-        density = (res.values["n"] @ lay.layer_region.T) / self.net.length_km
-        return Plan(state.step, cmds, res.objective, res.status, density), st
+        predicted = res.values["n"] @ self.cpb.layout.layer_region.T
+        return Plan(state.step, cmds, res.objective, res.status, predicted), st
 
     def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
+        held = self.plan.command_at(state.step, state) if self.plan is not None else None
         due = (
-            self.plan is None
+            held is None
             or self._last_solve_step is None
             or state.step - self._last_solve_step >= self.control_period
-            or self.plan.command_at(state.step) is None
         )
-        if due:
-            plan, st = self.solve(state, forecast)
-            self._last_solve_step = state.step
-            if plan is not None:
-                self.plan = plan
-                self.last_status = st
-                return plan.commands[0]
-            held = self.plan.command_at(state.step) if self.plan is not None else None
-            st.source = "fallback-plan" if held is not None else "default"
+        if not due:
+            self.last_status = StepStatus(state.step, "plan", predicted=self.plan.predicted_at(state.step))
+            return held
+        plan, st = self.solve(state, forecast)
+        self._last_solve_step = state.step
+        if plan is not None:
+            self.plan = plan
+            st.predicted = plan.predicted_at(state.step)
             self.last_status = st
-            return held if held is not None else self._default
-        self.last_status = StepStatus(state.step, "plan")
-        return self.plan.command_at(state.step)
+            return plan.commands[0]
+        st.source = "fallback-plan" if held is not None else "default"
+        if held is not None:
+            st.predicted = self.plan.predicted_at(state.step)
+        self.last_status = st
+        return held if held is not None else self._default
 
 
 @dataclass
@@ -120,8 +129,23 @@ class ClosedLoopResult:
     solve_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
+
+def tracking_errors(net: Network, records: list[StepRecord], statuses: list) -> np.ndarray:
+    """(steps,) for every executed step, max over regions of |vehicles after it - predicted|.
+
+    The prediction is the plan in force's (the one whose command was applied);
+    NaN where the step ran on no plan (the default command, or no status).
+    """
+    out = np.full(len(records), np.nan)
+    for i, (rec, st) in enumerate(zip(records, statuses)):
+        pred = getattr(st, "predicted", None)
+        if pred is not None:
+            out[i] = float(np.max(np.abs(rec.density * net.length_km - pred)))
+    return out
+
+
 def _solve_times(statuses):
-    return np.array([s.solve_time_s + s.setup_time_s for s in statuses if s.source != "plan"])
+    return np.array([s.solve_time_s + s.setup_time_s for s in statuses if s.source not in ("plan", "after-plan")])
 
 
 def run_closed_loop(
@@ -176,13 +200,19 @@ def run_open_loop(
     plant = Plant(net, scenario)
     forecast = demand_series(net, scenario, 0, H)
     plan, st = coord.solve(plant.state, forecast)
-    statuses = [st]
+    statuses = []
     records = []
     while plant.state.step < net.max_steps and not run_is_over(net, scenario, plant.state):
-        cmd = plan.command_at(plant.state.step) if plan is not None else None
+        k = plant.state.step
+        cmd = plan.command_at(k, plant.state) if plan is not None else None
         records.append(plant.step(cmd))
+        # the one solve's status first, then one per executed step of its plan
+        statuses.append(st if k == 0 else StepStatus(k, "plan" if cmd is not None else "after-plan"))
+        statuses[-1].predicted = plan.predicted_at(k) if plan is not None else None
         if on_step is not None:
             on_step(records[-1], st if len(records) == 1 else None)
+    if not statuses:
+        statuses = [st]
     if plan is None:
         statuses[0].source = "default"
     return ClosedLoopResult(

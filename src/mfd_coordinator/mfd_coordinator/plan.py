@@ -1,11 +1,27 @@
 """An optimal plan (LP solution) turned into plant commands, one per planned step.
 
-Shares are the planned flows divided by what they share: admission by the
-vehicles available at the origin (buffer + demand), routing / charging / exit
-by the layer's planned outflow, queue release by the planned queue.  Zero-flow
-rule: where the planned denominator is below `ZERO_FLOW` vehicles the share is
-that of the default command (shortest path; EVs charge where they are; queue
-released as chargers free up; admit all), so a command is never NaN.
+The plant sends from each layer (r, d, l) at most its sending flow S_rdl, its
+proportional share of the region's MFD outflow (`mfd_sim.model.sending_flow`),
+and holds what the command does not send.  So a planned flow becomes a share
+of S_rdl, not of the planned outflow: the plant then moves exactly the
+planned vehicles and holds the rest, as the plan does.
+
+Shares are computed against a *basis* state: at step 0 the measured state the
+plan was solved from; at a later step either the state the plan predicted for
+it (``execution="predicted"``, the default) or the state measured when the step
+comes (``execution="measured"``: the plan's flows in vehicles, applied as
+``min(plan, what is there)``).  Denominators:
+
+* route / charge / exit: S_rdl of the basis; a planned zero is a hold (share 0);
+* queue release: the planned releases over the basis queue (1 where the basis
+  queue is empty: there is nothing to hold, and a queued EV met there anyway
+  connects as soon as a charger is free);
+* admission: planned admissions over the vehicles available at the origin
+  (buffer + the step's demand), 1 where none are.
+
+Where the plan sends more than the basis can (a congested region after step 0,
+where the LP's per-layer bound is looser than one speed per region), the
+layer's shares are scaled down to sum to 1 (`clamped_command`).
 """
 
 from __future__ import annotations
@@ -15,13 +31,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mfd_sim.command import PlantCommand, clamped_command, default_command, validate_command
+from mfd_sim.command import PlantCommand, clamped_command, validate_command
+from mfd_sim.model import sending_flow
 from mfd_sim.network import Network
+from mfd_sim.plant import PlantState
 
 from .layout import Layout
 from .problem import LPParameters
 
 ZERO_FLOW = 1e-6  # vehicles
+EXECUTIONS = ("predicted", "measured")
 
 
 @dataclass
@@ -29,20 +48,34 @@ class Plan:
     """The commands of one solve, for steps start_step .. start_step + len - 1."""
 
     start_step: int
-    commands: Sequence[PlantCommand]
+    commands: "PlannedCommands"
     objective: float
     status: str
-    predicted_density: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (H, R)
+    predicted_vehicles: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (H, R) after each step
 
-    def command_at(self, step: int) -> PlantCommand | None:
-        """The planned command for `step`; None outside the plan or if it cannot be made valid."""
+    def command_at(self, step: int, state: PlantState | None = None) -> PlantCommand | None:
+        """The planned command for `step`; None outside the plan or if it cannot be made valid.
+
+        `state`, the measured state at `step`, is the basis of the shares when
+        the plan executes against measured states.
+        """
         j = step - self.start_step
         if not 0 <= j < len(self.commands):
             return None
         try:
-            return self.commands[j]
+            return self.commands.command(j, state)
         except ValueError:  # the caller falls back as for a missing plan step
             return None
+
+    def predicted_at(self, step: int) -> np.ndarray | None:
+        """(R,) vehicles per region the plan predicts after `step`; None outside the plan."""
+        j = step - self.start_step
+        return self.predicted_vehicles[j] if 0 <= j < len(self.predicted_vehicles) else None
+
+    @property
+    def predicted_density(self) -> np.ndarray:
+        """(H, R) veh/km the plan predicts after each step."""
+        return self.predicted_vehicles / self.commands.net.length_km
 
     @property
     def valid_until(self) -> int:
@@ -56,35 +89,95 @@ def _ratio(num, den, fallback):
 
 
 class PlannedCommands(Sequence):
-    """A plan's commands, each clamped and validated when first asked for.
+    """A plan's commands, each built, clamped and validated when first asked for.
 
     A control period of M uses M of the H planned steps (more only while a
     failed solve falls back on the plan), so building all H on every solve
     would be wasted work.
     """
 
-    def __init__(self, net: Network, shares: dict):
-        self._net = net
-        self._shares = shares
+    def __init__(self, net: Network, lay: Layout, flows: dict, basis: dict, execution: str, admit_all: bool):
+        if execution not in EXECUTIONS:
+            raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
+        self.net = net
+        self._lay = lay
+        self._flows = flows  # per step, flat LP layouts
+        self._basis = basis  # predicted state at the start of each step: n (R,D,G), buffer, queue, demand
+        self.execution = execution
+        self._admit_all = admit_all
         self._cache: dict[int, PlantCommand] = {}
 
     def __len__(self) -> int:
-        return len(self._shares["admission"])
+        return len(self._flows["admit"])
 
     def __getitem__(self, j: int) -> PlantCommand:
         if j < 0:
             j += len(self)
+        return self.command(j)
+
+    def command(self, j: int, state: PlantState | None = None) -> PlantCommand:
+        """Command of planned step j; against `state` if the plan executes on measured states."""
         if not 0 <= j < len(self):
             raise IndexError(j)
+        if j > 0 and state is not None and self.execution == "measured":
+            lay = self._lay
+            basis = {
+                "n": state.n,
+                "buffer": state.buffer.reshape(-1),
+                "queue": state.queue.reshape(-1)[lay.ev_layers],
+                "demand": self._basis["demand"][j],
+            }
+            return self._build(j, basis)
         if j not in self._cache:
-            cmd = PlantCommand(**{k: v[j] for k, v in self._shares.items()})
-            # every layer's shares are its planned flows over their sum, or the default
-            # command's (zero-flow rule), so clipping the solver's float dust and
-            # rescaling to a sum of exactly 1 is all that is left to do
-            cmd = clamped_command(self._net, cmd)
-            validate_command(self._net, cmd)
-            self._cache[j] = cmd
+            self._cache[j] = self._build(j, {k: v[j] for k, v in self._basis.items()})
         return self._cache[j]
+
+    def _from_queue(self, f: dict, queue: np.ndarray) -> np.ndarray:
+        """(V,) queued EVs to release so that the plant connects what the plan connects.
+
+        The plant releases queued EVs first, then connects the same fraction
+        f_r of every layer's arrivals to the chargers left in region r. The plan
+        connects conn_v of layer v, from arrivals ch_v and queue Q_v in any mix;
+        releasing conn_v - f_r ch_v from the queue reproduces it exactly when
+        f_r = min_v conn_v / ch_v is also what the plant finds (the chargers are
+        full after the step, or f_r = 1), and no layer needs more from its queue
+        than it has.
+        """
+        lay = self._lay
+        conn, ch = f["connect"], f["to_station"]
+        frac = np.ones(lay.R)
+        arriving = ch > ZERO_FLOW
+        np.minimum.at(frac, lay.ev_region_index[arriving], conn[arriving] / ch[arriving])
+        need = np.zeros(lay.R)  # the fraction of arrivals the queues' contents force
+        np.maximum.at(need, lay.ev_region_index[arriving], (conn[arriving] - queue[arriving]) / ch[arriving])
+        frac = np.clip(np.maximum(frac, need), 0.0, 1.0)[lay.ev_region_index]
+        return np.clip(conn - frac * ch, 0.0, queue)
+
+    def _build(self, j: int, basis: dict) -> PlantCommand:
+        net, lay = self.net, self._lay
+        R, D, G, E, O = lay.R, lay.D, lay.G, lay.E, lay.O
+        f = {k: v[j] for k, v in self._flows.items()}
+        send = sending_flow(net, basis["n"]).reshape(-1)  # (M,)
+        route = _ratio(f["transfer"], send[lay.edge_layer_src], 0.0)
+        charge = np.zeros(R * D * G)
+        charge[lay.ev_layers] = _ratio(f["to_station"], send[lay.ev_layers], 0.0)
+        exit_ = _ratio(f["exit"], send[lay.exit_layers], 0.0)
+        queue_release = np.ones(R * D * G)
+        queue_release[lay.ev_layers] = _ratio(self._from_queue(f, basis["queue"]), basis["queue"], 1.0)
+        available = basis["buffer"] + basis["demand"]
+        admission = np.ones(O * D * G) if self._admit_all else _ratio(f["admit"], available, 1.0)
+        cmd = PlantCommand(
+            admission=admission.reshape(O, D, G),
+            route=route.reshape(E, D, G),
+            charge=charge.reshape(R, D, G),
+            exit=exit_,
+            queue_release=queue_release.reshape(R, D, G),
+        )
+        # shares above 1 (the plan sends more than the basis has) are scaled
+        # down, the solver's float dust clipped; then the command is exact
+        cmd = clamped_command(net, cmd)
+        validate_command(net, cmd)
+        return cmd
 
 
 def planned_commands(
@@ -94,6 +187,7 @@ def planned_commands(
     params: LPParameters,
     admit_all: bool = False,
     steps: int | None = None,
+    execution: str = "predicted",
 ) -> PlannedCommands:
     """Commands for the first `steps` (default all) planned steps of an LP solution, built lazily.
 
@@ -105,36 +199,15 @@ def planned_commands(
     for name in ("n", "transfer", "to_station", "exit", "connect", "admit", "buffer", "queue"):
         if not np.all(np.isfinite(values[name][:steps])):
             raise ValueError(f"{name}: the solution is not finite")
-    R, D, G, E, O = lay.R, lay.D, lay.G, lay.E, lay.O
-    default = default_command(net)
-    x = np.maximum(values["transfer"][:steps], 0.0)
-    ch = np.maximum(values["to_station"][:steps], 0.0)
-    ex = np.maximum(values["exit"][:steps], 0.0)
-    conn = np.maximum(values["connect"][:steps], 0.0)
-    adm = np.maximum(values["admit"][:steps], 0.0)
-    buf_at = np.vstack([params.buffer0[None], values["buffer"][: steps - 1]])
-    que_at = np.vstack([params.queue0[None], values["queue"][: steps - 1]])
-    out = x @ lay.edge_out.T + ch @ lay.ev_to_layer.T + ex @ lay.exit_to_layer.T  # (steps, M)
-
-    out_e = out[:, lay.edge_layer_src]
-    route = _ratio(x, out_e, default.route.reshape(-1)[None, :]).reshape(steps, E, D, G)
-    ev_out = out[:, lay.ev_layers]
-    charge = np.zeros((steps, R * D * G))
-    charge[:, lay.ev_layers] = _ratio(ch, ev_out, default.charge.reshape(-1)[lay.ev_layers][None, :])
-    exit_ = _ratio(ex, out[:, lay.exit_layers], default.exit[None, :])
-    # queue release: the planned connections not served by this step's arrivals
-    from_queue = np.maximum(conn - ch, 0.0)
-    queue_release = np.ones((steps, R * D * G))
-    queue_release[:, lay.ev_layers] = _ratio(from_queue, que_at, 1.0)
-    available = buf_at + params.demand[:steps]
-    admission = np.ones_like(adm) if admit_all else _ratio(adm, available, 1.0)
-    cmds = PlannedCommands(net, dict(
-        admission=admission.reshape(steps, O, D, G),
-        route=route,
-        charge=charge.reshape(steps, R, D, G),
-        exit=exit_,
-        queue_release=queue_release.reshape(steps, R, D, G),
-    ))
+    flows = {k: np.maximum(values[k][:steps], 0.0) for k in ("transfer", "to_station", "exit", "connect", "admit")}
+    n_at = np.vstack([params.n0[None], np.maximum(values["n"][: steps - 1], 0.0)])
+    basis = {
+        "n": n_at.reshape(steps, lay.R, lay.D, lay.G),
+        "buffer": np.vstack([params.buffer0[None], values["buffer"][: steps - 1]]),
+        "queue": np.vstack([params.queue0[None], values["queue"][: steps - 1]]),
+        "demand": params.demand[:steps],
+    }
+    cmds = PlannedCommands(net, lay, flows, basis, execution, admit_all)
     cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
     return cmds
 
@@ -147,5 +220,5 @@ def plan_commands(
     admit_all: bool = False,
     steps: int | None = None,
 ) -> list[PlantCommand]:
-    """Every command of `planned_commands`, built now."""
+    """Every command of `planned_commands` (shares against the predicted states), built now."""
     return list(planned_commands(net, lay, values, params, admit_all, steps))

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mfd_sim.command import sp_route_shares
+from mfd_sim.model import free_flow_steps
 from mfd_sim.network import Network
 
 from .layout import Layout, build_layout
@@ -53,6 +54,11 @@ class ProblemSettings:
     # that keeps the problem feasible from any measured state (a region near jam
     # density with known releases due would otherwise make it infeasible).
     held_release_weight: float = 1e6
+    # Terminal cost-to-go (MODEL.md section 4): every vehicle left at the horizon's
+    # end costs a lower bound of its remaining time (charge still to do, free-flow
+    # travel to its destination), so postponing anything past the horizon is
+    # strictly worse than doing it now. Off only to measure what it does.
+    terminal_cost: bool = True
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -81,6 +87,9 @@ class LPParameters:
     demand: np.ndarray  # (H, O*D*G) vehicles requesting entry in each step
     release: np.ndarray  # (H, V) already connected EVs leaving the charger in each step
     unfulfilled0: float = 0.0  # S^d(0) - S^c(0)
+    # (M,) what each layer can send in step 0: its sending flow S_rdl at the measured
+    # state (`mfd_sim.model.sending_flow`); None: no bound beyond the LP's own
+    send0: np.ndarray | None = None
 
 
 @dataclass(eq=False)
@@ -96,7 +105,16 @@ class CoordinatorProblem:
 
     def set_parameters(self, values: LPParameters) -> None:
         for name, p in self.params.items():
-            p.value = np.asarray(getattr(values, name), dtype=float).reshape(p.shape)
+            value = getattr(values, name)
+            if name == "send0" and value is None:
+                value = self.no_send_bound
+            p.value = np.asarray(value, dtype=float).reshape(p.shape)
+
+    @property
+    def no_send_bound(self) -> np.ndarray:
+        """(M,) a sending bound that never binds: the region's vehicles at jam density."""
+        net, lay = self.net, self.layout
+        return np.repeat(net.rho_j * net.length_km, lay.D * lay.G)
 
 
 def _shift_matrix(H: int, taus: np.ndarray) -> sp.csr_matrix:
@@ -122,6 +140,29 @@ def charging_tail(H: int, taus: np.ndarray) -> np.ndarray:
     """
     k = np.arange(H)[:, None]
     return np.maximum(0, k + taus[None, :] - H).astype(float)
+
+
+def terminal_costs(net: Network, lay: Layout) -> dict[str, np.ndarray]:
+    """Lower bounds of the states a vehicle left at the horizon's end is still counted in.
+
+    A vehicle counted after step H-1 that needs T steps to leave the network
+    (`free_flow_steps`: the free-flow crossing of every region to its
+    destination, the destination's own included) exits during step H-1+T, so
+    it is counted T - 1 more times. An EV with demand (in the network, a queue
+    or a buffer) first charges for tau_l steps, then travels: tau_l + T.  A
+    buffered vehicle enters during step H: T (+ tau_l).  ``released_late``: an
+    EV connected inside the horizon but released at step H or later is counted
+    from its release on, T times (its remaining charge is `charging_tail`).
+    """
+    T = free_flow_steps(net)
+    T = np.where(np.isfinite(T), T, 1.0)  # unreachable pairs carry no vehicles
+    tau = net.charging_steps.astype(float)
+    G = lay.G
+    layer = np.where(np.arange(G)[None, None, :] == 0, T[:, :, None] - 1.0, T[:, :, None] + tau[None, None, :])
+    buffer = T[net.origins][:, :, None] + tau[None, None, :]
+    rr, dd, _ = np.unravel_index(lay.ev_layers, (lay.R, lay.D, lay.G))
+    layer = layer.reshape(-1)
+    return {"n": layer, "buffer": buffer.reshape(-1), "queue": layer[lay.ev_layers], "released_late": T[rr, dd]}
 
 
 def restricted_columns(net: Network, lay: Layout, strategy: str) -> tuple[np.ndarray, np.ndarray]:
@@ -159,6 +200,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         "demand": cp.Parameter((H, ODG), nonneg=True, name="demand"),
         "release": cp.Parameter((H, V), nonneg=True, name="release"),
         "unfulfilled0": cp.Parameter(nonneg=True, name="unfulfilled0"),
+        "send0": cp.Parameter(M, nonneg=True, name="send0"),
     }
     # decisions (vehicles per step) and states (vehicles after each step)
     v = {
@@ -212,6 +254,10 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     cons = [
         # q_rd^l <= v_f rho_rd^l (the free-flow bound per layer; summed it gives q_hat <= v_f rho_hat)
         out <= cp.multiply(n_at, vf_ts_l[None, :]),
+        # what the plant can really send in step 0: each layer's proportional share of
+        # its region's MFD outflow at the measured state (one speed per region); past
+        # critical density the bounds above would let one layer take more than that
+        out[0] <= p["send0"],
         # congested branch of the MFD: q_hat <= q_c - w (rho_hat - rho_c)
         out @ T(lay.layer_region) <= (net.q_c + net.w_back * net.rho_c)[None, :] * ts - cp.multiply(n_hat, w_ts_l[None, :]),
         # boundary capacity into the receiving region (two linear upper bounds)
@@ -249,9 +295,15 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     in_system = cp.sum(n) + cp.sum(buf) + cp.sum(que) + cp.sum(chg)
     ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
     unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
+    tail = charging_tail(H, taus)
+    if settings.terminal_cost:
+        term = terminal_costs(net, lay)
+        late = np.arange(H)[:, None] + taus[None, :] >= H  # released at step H or later
+        tail = tail + late * term["released_late"][None, :]
+        in_system = in_system + term["n"] @ n[H - 1] + term["buffer"] @ buf[H - 1] + term["queue"] @ que[H - 1]
     objective = (
         in_system
-        + cp.sum(cp.multiply(charging_tail(H, taus), conn))
+        + cp.sum(cp.multiply(tail, conn))
         + settings.transfer_cost * cp.sum(x)
         + settings.held_release_weight * cp.sum(held)
     )

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from mfd_sim.model import sending_flow
+from mfd_sim.network import Network
 from mfd_sim.plant import PlantState
 
 from .layout import Layout
 from .problem import LPParameters
 
 
-def lp_parameters(lay: Layout, state: PlantState, forecast: np.ndarray, horizon: int) -> LPParameters:
+def lp_parameters(net: Network, lay: Layout, state: PlantState, forecast: np.ndarray, horizon: int) -> LPParameters:
     """`forecast` is the demand (H', O, D, G) for steps k, k+1, ...; padded with 0 to H."""
     forecast = np.asarray(forecast, dtype=float)
     H = horizon
@@ -30,4 +32,5 @@ def lp_parameters(lay: Layout, state: PlantState, forecast: np.ndarray, horizon:
         demand=demand,
         release=release,
         unfulfilled0=max(0.0, state.ev_requested - state.connected),
+        send0=sending_flow(net, state.n).reshape(-1),
     )

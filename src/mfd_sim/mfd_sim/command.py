@@ -5,15 +5,20 @@ measured state differs from the one it was planned on:
 
 * ``admission[o, d, l]``: share of the vehicles available at origin o (buffer
   plus new demand) that is admitted this step;
-* ``route[e, d, l]``: share of the outflow of (r, d, l) sent over directed edge
-  e = (r, j) of ``Network.edges``;
-* ``charge[r, d, l]``: share of the outflow of (r, d, l), l >= 1, that heads for
-  the charging station of r;
-* ``exit[d]``: share of the group-0 outflow of destination region d that exits;
+* ``route[e, d, l]``: share of the sending flow of (r, d, l) sent over directed
+  edge e = (r, j) of ``Network.edges``;
+* ``charge[r, d, l]``: share of the sending flow of (r, d, l), l >= 1, that
+  heads for the charging station of r;
+* ``exit[d]``: share of the group-0 sending flow of destination region d that exits;
 * ``queue_release[r, d, l]``: share of the charging queue released to chargers.
 
+The sending flow of a layer is its proportional part of the region's MFD
+outflow, S_rdl = (n_rdl / n_hat_r) Q(rho_hat_r) T_s (`model.sending_flow`).
 For every (r, d, l) the outflow shares (route over r's edges, charge, exit)
-sum to 1: the plant's outflow is the MFD equality and must go somewhere.
+sum to at most 1; the rest, ``1 - sum``, is held in the region this step
+(perimeter metering: Geroliminis et al. 2013, with route guidance as in
+Sirmatel & Geroliminis 2018). Held vehicles keep counting in their region's
+density. The default command holds nothing.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ def command_shapes(net: Network) -> dict[str, tuple]:
 
 
 def outflow_share_sum(net: Network, cmd: PlantCommand) -> np.ndarray:
-    """(R, D, G) sum of the outflow shares of every (r, d, l): 1 for a valid command."""
+    """(R, D, G) sum of the outflow shares of every (r, d, l): at most 1; 1 - sum is held."""
     total = np.zeros((net.n_regions, len(net.destinations), net.n_groups))
     np.add.at(total, net.edges[:, 0], cmd.route)
     total += cmd.charge
@@ -109,35 +114,31 @@ def validate_command(net: Network, cmd: PlantCommand) -> None:
     if (cmd.charge[:, :, 0] > SHARE_TOL).any():
         raise ValueError("command.charge: group 0 has no charging demand, its share must be 0")
     total = outflow_share_sum(net, cmd)
-    bad = np.argwhere(np.abs(total - 1.0) > SHARE_TOL)
+    bad = np.argwhere(total > 1.0 + SHARE_TOL)
     if bad.size:
         r, d, l = bad[0]
         raise ValueError(
             f"command.route: outflow shares of region {net.region_ids[r]!r}, destination "
-            f"{net.region_ids[net.destinations[d]]!r}, group {l} sum to {total[r, d, l]:.6g}, not 1"
+            f"{net.region_ids[net.destinations[d]]!r}, group {l} sum to {total[r, d, l]:.6g}, more than 1"
         )
 
 
 def clamped_command(net: Network, cmd: PlantCommand) -> PlantCommand:
-    """A copy of `cmd` with its shares made exact (clipped to [0, 1], sums of 1).
-
-    Apply it to a validated command, or before validating one built from a
-    plan; a command whose outflow shares sum to 0 comes out NaN and fails
-    validation.
+    """A copy of `cmd` with its shares made exact (clipped to [0, 1], sums at most 1).
 
     `validate_command` accepts shares up to SHARE_TOL outside the rules (float
     dust from a solver).  Applied as they are, such shares can move more
     vehicles than there are (an exit share of 1 + 5e-7 on a region that empties
     in one step leaves -5e-7 vehicles per vehicle), which the plant's invariant
     checks then reject.  So clip every share to [0, 1], zero group 0's charging
-    share and rescale each (r, d, l)'s outflow shares to sum to exactly 1.
+    share and scale down each (r, d, l) whose outflow shares sum to more than 1.
     """
     c = cmd.copy()
     for a in c.arrays():
         np.clip(a, 0.0, 1.0, out=a)
     c.charge[:, :, 0] = 0.0
-    total = outflow_share_sum(net, c)  # within SHARE_TOL of 1 after validation
-    c.route /= total[net.edges[:, 0]]
-    c.charge /= total
-    c.exit /= total[net.destinations, np.arange(len(net.destinations)), 0]
+    scale = 1.0 / np.maximum(outflow_share_sum(net, c), 1.0)
+    c.route *= scale[net.edges[:, 0]]
+    c.charge *= scale
+    c.exit *= scale[net.destinations, np.arange(len(net.destinations)), 0]
     return c

@@ -6,6 +6,7 @@ axes); units are the paper's: densities veh/km, flows veh/h, times h.
 
 from __future__ import annotations
 
+import heapq
 from collections import deque
 
 import numpy as np
@@ -42,6 +43,51 @@ def region_density(net: Network, n_rdl: np.ndarray) -> np.ndarray:
 
 def mfd_outflow(net: Network, rho_hat: np.ndarray) -> np.ndarray:
     return mfd_flow(rho_hat, net.rho_c, net.rho_j, net.q_c)
+
+
+def sending_flow(net: Network, n_rdl: np.ndarray) -> np.ndarray:
+    """Vehicles each (r, d, l) layer sends during one step: S_rdl = (n_rdl / n_hat_r) Q(rho_hat_r) T_s.
+
+    One speed per region: the region's MFD outflow (at most the vehicles it
+    holds) is shared by its layers in proportion to their vehicles. This is all
+    a layer can send; a command may send less (perimeter metering), never more.
+    Broadcasts over leading axes of `n_rdl` (..., R, D, G).
+    """
+    n_rdl = np.asarray(n_rdl, dtype=float)
+    n_hat = n_rdl.sum(axis=(-1, -2))
+    out = np.minimum(mfd_outflow(net, n_hat / net.length_km) * net.ts_h, n_hat)
+    share = np.divide(out, n_hat, out=np.zeros_like(n_hat), where=n_hat > 0)
+    return n_rdl * share[..., None, None]
+
+
+def free_flow_steps(net: Network) -> np.ndarray:
+    """(R, D) least steps a vehicle in region r needs to leave the network at destination d.
+
+    A lower bound of its remaining travel time: the region-weighted shortest path
+    from r to d at free-flow speed, each region on it (r and d included) crossed
+    in L_k / (v_f,k T_s) steps. Infinite where d cannot be reached.
+    """
+    weight = net.length_km / (net.v_free * net.ts_h)  # steps to cross each region
+    R = net.n_regions
+    adj = [net.neighbours(r) for r in range(R)]
+    out = np.full((R, len(net.destinations)), np.inf)
+    for k, d in enumerate(net.destinations):
+        # Dijkstra from the destination (undirected adjacency): cost of a path
+        # is the sum of its regions' weights, d's own included
+        dist = np.full(R, np.inf)
+        dist[d] = weight[d]
+        todo = [(dist[d], int(d))]
+        while todo:
+            c, u = heapq.heappop(todo)
+            if c > dist[u]:
+                continue
+            for j in adj[u]:
+                cj = c + weight[j]
+                if cj < dist[j]:
+                    dist[j] = cj
+                    heapq.heappush(todo, (cj, int(j)))
+        out[:, k] = dist
+    return out
 
 
 def edge_capacity(net: Network, rho_hat: np.ndarray) -> np.ndarray:

@@ -6,6 +6,8 @@ One `Plant.step` advances one sampling interval T_s:
 2. every region's outflow is the MFD equality Q(rho_hat) * T_s, shared by its
    (destination, group) layers in proportion to their vehicles (one speed per
    region), and split by the command's shares over edges, charging and exit;
+   what the shares leave is held in the region (perimeter metering) and keeps
+   counting in its density;
 3. transfers over a boundary are scaled down to B_rj * T_s; admissions to the
    origin's entry capacity B_o^entry * T_s (same law, receiving = origin);
 4. at each station, queued EVs are released to free chargers as commanded,
@@ -29,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .command import PlantCommand, clamped_command, default_command, validate_command
-from .model import edge_capacity, entry_capacity, mfd_outflow, region_density
+from .model import edge_capacity, entry_capacity, region_density, sending_flow
 from .network import Network, Scenario
 from .model import demand_at
 
@@ -103,6 +105,7 @@ class StepRecord:
     turned_back: float
     held_release: float
     boundary_limited: int  # number of edges scaled down by B_rj
+    metered: float  # vehicles the command held in their region (sending flow not sent)
     density: np.ndarray  # (R,) veh/km after the step
     queue: np.ndarray  # (R,) queued EVs after the step
     charging: np.ndarray  # (R,) EVs on chargers after the step
@@ -171,13 +174,12 @@ class Plant:
         # 2. MFD outflow, shared in proportion to vehicles, split by the command
         n_hat = s.n.sum(axis=(1, 2))
         rho_hat = n_hat / net.length_km
-        out_total = np.minimum(mfd_outflow(net, rho_hat) * ts, n_hat)
-        share = np.divide(out_total, n_hat, out=np.zeros(R), where=n_hat > 0)
-        out = s.n * share[:, None, None]
+        out = sending_flow(net, s.n)
         to_edge = out[self._src] * cmd.route
         to_station = out * cmd.charge
         to_exit = np.zeros_like(out)
         to_exit[net.destinations, self._dpos, 0] = out[net.destinations, self._dpos, 0] * cmd.exit
+        metered = float(out.sum() - to_edge.sum() - to_station.sum() - to_exit.sum())
 
         # 3. boundary capacity
         want_e = to_edge.sum(axis=(1, 2))
@@ -258,6 +260,7 @@ class Plant:
             turned_back=float(turned_back.sum()),
             held_release=float(held.sum()),
             boundary_limited=limited,
+            metered=max(metered, 0.0),
             density=region_density(net, n),
             queue=new.queue.sum(axis=(1, 2)),
             charging=new.release.sum(axis=(1, 2, 3)),
