@@ -290,8 +290,10 @@ def check_plan(
     if strategy == "wdm":
         J += wdm_buffer_weight * float(buf.sum())
     if fulfilment == "penalty":
-        # default: the horizon plus the longest charge (see ProblemSettings.weight)
-        weight = float(H + net.charging_steps.max() if unfulfilled_weight is None else unfulfilled_weight)
+        # default: 0 with the terminal cost (it already prices an unconnected EV),
+        # else the horizon plus the longest charge (see ProblemSettings.weight)
+        default = 0.0 if terminal_cost else float(H + net.charging_steps.max())
+        weight = default if unfulfilled_weight is None else float(unfulfilled_weight)
         J += weight * unfulfilled
     rep.objective = J
     return rep

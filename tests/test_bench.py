@@ -18,10 +18,15 @@ def test_bench_routes_agree_and_csv_has_every_case(tmp_path, capsys):
         assert r["status"] == "optimal", r
         assert int(r["re_solves"]) == 3  # closed loop: solves at steps 0, 2, 4, 6
         assert float(r["solve_s"]) > 0 and int(r["variables"]) > 0 and float(r["peak_mb"]) > 0
+    loop = rows[-1]  # closed loop: the solve-time tail over all 4 solves, the run's quality, the tracking
+    assert float(loop["p50_s"]) <= float(loop["p95_s"]) <= float(loop["p99_s"]) <= float(loop["max_s"])
+    assert int(loop["steps"]) == 7 and float(loop["avg_total_min"]) > 0
+    assert 0 <= float(loop["tracking_error_mean_veh"]) <= float(loop["tracking_error_max_veh"])
     objs = [float(r["objective"]) for r in rows[:3]]
     assert max(objs) - min(objs) <= 1e-4 * max(1.0, abs(objs[0]))
     out = capsys.readouterr().out
     assert "| route | 4x4 | 4 | highs |" in out and "machine:" in out
+    assert "| closed loop M=2, 7 steps | 4 | highs | 7 |" in out
 
 
 def test_case_stopped_at_wall_limit_keeps_sizes_and_shows_a_lower_bound():

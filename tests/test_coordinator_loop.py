@@ -357,3 +357,36 @@ def test_a_planned_step_that_cannot_be_made_valid_is_no_command(monkeypatch):
     monkeypatch.setattr("mfd_coordinator.plan.validate_command", refuse)
     assert plan.command_at(plan.start_step + 2) is None  # the caller falls back
     assert plan.command_at(plan.start_step) is not None  # built before, kept
+
+
+def test_no_ev_waits_in_a_queue_while_a_charger_of_its_region_is_free():
+    # Charges of 10 and 25 steps and a horizon of 12: a connection made now or a
+    # few steps later used to cost the same inside the horizon, and a rolling
+    # horizon kept postponing it (EVs queued for tens of steps next to free
+    # chargers, and with metering a planned zero holds them). The terminal
+    # cost-to-go makes postponing strictly worse.
+    groups = [{"name": "g0", "charging_steps": 0, "share": 0.6},
+              {"name": "ev10", "charging_steps": 10, "share": 0.2},
+              {"name": "ev25", "charging_steps": 25, "share": 0.2}]
+    base = net_dict([1], [], [1], [1], groups=groups, sampling_time_s=60, scenarios=scenario(600.0, end_min=20),
+                    max_run_min=120, region={"chargers": 10.0, "queue": 5.0})
+    net = network_from_dict(grid_network_dict(2, 2, origins=[1, 4], destinations=[2, 3], base=base))
+    res = run_closed_loop(net, net.scenario("s"), "proposed", horizon=12)
+    assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-9)
+    assert max(r.in_queues for r in res.records) > 0.5  # the stations do queue
+    for rec in res.records:
+        idle_while_queued = np.minimum(rec.queue, net.chargers - rec.charging)
+        assert idle_while_queued.max() <= 1e-6, (rec.step, rec.queue, rec.charging)
+
+
+def test_a_held_plan_executes_its_later_steps_against_the_predicted_state():
+    # With M = 3 the second and third planned steps are applied as shares of the
+    # sending flow at the state the plan predicted; without congestion the plant
+    # then follows the plan exactly (tracking error ~0).
+    from mfd_coordinator.coordinator import tracking_errors
+
+    net = grid2(groups=EVS, mean=600.0, chargers=(5, 5, 5, 5))
+    res = run_closed_loop(net, net.scenario("s"), "proposed", horizon=6, control_period=3)
+    err = tracking_errors(net, res.records, res.statuses)
+    assert [s.source for s in res.statuses[:6]] == ["solve", "plan", "plan"] * 2
+    assert np.isfinite(err).all() and err.max() <= 1e-6 * res.metrics.vehicles_requested

@@ -290,9 +290,9 @@ def test_release_into_a_full_region_is_held_on_the_charger(route):
 def test_objective_includes_the_constant_penalty_of_known_unfulfilled_evs():
     # The penalty weight * (S^d(0) - S^c(0) + EV demand) is a constant of the solve
     # (parameters only).  Every route must report it: without it the objective of
-    # ev_single with H = 6 would read 16 - 6*4 = -8.
+    # ev_single with H = 6 and a weight of 6 would read 16 - 6*4 = -8.
     net, s = ev_single()
-    objs = [solve(net, s, 6, route=r)[0].objective for r in ROUTES + ("cvxpy-clarabel",)]
+    objs = [solve(net, s, 6, route=r, unfulfilled_weight=6.0)[0].objective for r in ROUTES + ("cvxpy-clarabel",)]
     np.testing.assert_allclose(objs, 16.0, rtol=1e-6)
 
 

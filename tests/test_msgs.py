@@ -75,7 +75,7 @@ def make(kind, dims=DIMS, seed=0):
     if kind is CommandMsg:
         return CommandMsg(
             network=dims.network, valid_from_step=7, valid_until_step=7, strategy="proposed", horizon=60,
-            status="optimal", objective=-1 / 3, solve_time_s=0.125,
+            status="optimal", objective=-1 / 3, solve_time_s=0.125, edges=dims.edges,
             admission=shares(O, D, G), route=shares(E, D, G), charge=shares(R, D, G),
             exit=shares(D), queue_release=shares(R, D, G),
         )  # fmt: skip
@@ -230,6 +230,12 @@ CASES = {
     "wrong-kind": (StateMsg, lambda: set_field(StateMsg, "schema", "mfd/command@1"), "schema", "wrong message kind"),
     "unsupported-version": (StateMsg, lambda: set_field(StateMsg, "schema", "mfd/state@2"), "schema",
                             "unsupported version '2'"),  # fmt: skip
+    "command-version-1": (CommandMsg, lambda: set_field(CommandMsg, "schema", "mfd/command@1"), "schema",
+                          "unsupported version '1' of mfd/command (this build reads mfd/command@2)"),  # fmt: skip
+    "edges-of-another-order": (CommandMsg, lambda: set_field(CommandMsg, "edges", [[2, 1], [1, 2]]), "edges",
+                               "does not match the network's 2 edges in their order"),  # fmt: skip
+    "edge-not-a-pair": (CommandMsg, lambda: set_field(CommandMsg, "edges", [[1, 2, 1], [2, 1]]), "edges",
+                        "every edge is a [from, to] pair"),  # fmt: skip
     "schema-not-string": (CommandMsg, lambda: set_field(CommandMsg, "schema", 1), "schema", "expected a string"),
     "wrong-shape": (StateMsg, lambda: set_field(StateMsg, "n", [[[0.0, 0.0]]] * 3), "n",
                     "wrong shape: expected (R, D, G) = (2, 1, 2), axis R has length 3"),  # fmt: skip

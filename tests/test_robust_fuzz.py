@@ -145,7 +145,7 @@ def assert_clear_refusal(line, prefix: str, field: str):
 
 # -- hostile messages ------------------------------------------------------------------------
 KINDS = {"command": CommandMsg, "state": StateMsg, "forecast": ForecastMsg}
-SCHEMAS = ("mfd/state@1", "mfd/forecast@1", "mfd/command@1", "mfd/metrics@1")
+SCHEMAS = ("mfd/state@1", "mfd/forecast@1", "mfd/command@2", "mfd/metrics@1", "mfd/command@1")
 RAW = "@@raw@@"  # marks a literal that Python values cannot produce: "@@raw@@1e999" -> 1e999
 
 
@@ -260,7 +260,8 @@ def hostile(draw, kind: str, base: dict, step: int | None = None, network: str =
         else:
             right = obj["schema"]
             obj["schema"] = draw(st.one_of(
-                st.sampled_from([s for s in SCHEMAS if s != right] + [right.replace("@1", v) for v in ("@0", "@2", "@1.1", "@", "")]),
+                st.sampled_from([s for s in SCHEMAS if s != right]
+                                + [right.rpartition("@")[0] + v for v in ("@0", "@3", "@1.1", "@", "") if v]),
                 safe_text.filter(lambda s: s != right), st.integers(), st.none(), st.lists(st.just(right), max_size=1)))
         return Hostile(cat, "schema", dumps(obj))
     if cat == "missing":

@@ -92,11 +92,13 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
 def _closed_loop_case(q, horizon, period, steps, route, time_limit):
     """Child process: the coordinator on the plant, as in the main job, timing every solve."""
     try:
+        from mfd_sim.metrics import summarise
         from mfd_sim.model import demand_series
         from mfd_sim.network import load_network
         from mfd_sim.plant import Plant
+        from mfd_sim.runner import run_is_over
 
-        from .coordinator import Coordinator
+        from .coordinator import Coordinator, tracking_errors
         from .solvers import SolverSettings
 
         net = load_network()
@@ -105,7 +107,10 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit):
         coord = Coordinator(net, "proposed", horizon, period, SolverSettings(route=route, time_limit_s=time_limit))
         q.put(("sizes", dict(sizes=coord.lp.sizes(), compile_s=time.perf_counter() - t, peak_mb=_peak_mb())))
         plant = Plant(net, sc)
+        records = []
         for _ in range(steps):
+            if run_is_over(net, sc, plant.state):
+                break
             forecast = demand_series(net, sc, plant.state.step, horizon)
             t0 = time.perf_counter()
             cmd = coord.command(plant.state, forecast)
@@ -117,7 +122,9 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit):
                            command_s=max(0.0, (t1 - t0) - st.solve_time_s - st.setup_time_s), total_s=t1 - t0,
                            iterations=st.iterations)
                 q.put(("row", dict(row=row, peak_mb=_peak_mb())))
-            plant.step(cmd)
+            records.append(plant.step(cmd))
+            q.put(("step", dict(tracking_error=float(tracking_errors(net, records[-1:], [st])[0]))))
+        q.put(("metrics", dict(avg_total_min=summarise(net, records).avg_total_min, steps=len(records))))
         q.put(("done", {}))
     except Exception as err:  # noqa: BLE001 -- reported in the table
         q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
@@ -160,6 +167,10 @@ def _run_child(target, args, wall_limit):
         if kind == "row":
             out["rows"].append(msg["row"])
             out["peak_mb"] = msg["peak_mb"]
+        elif kind == "step":
+            out.setdefault("tracking", []).append(msg["tracking_error"])
+        elif kind == "metrics":
+            out.update(msg)
         elif kind == "sizes":
             out.update(msg)
         elif kind == "error":
@@ -206,6 +217,19 @@ def _summary(name, grid, horizon, route, out):
     if solved:
         row["objective"] = round(float(np.median(solved)), 4)
     row["re_solves"] = len(rest)
+    if rows and "tracking" in out:  # closed loop: the tail of every solve, the run's quality
+        every = np.array([r["total_s"] for r in rows])
+        for p in (50, 95, 99):
+            row[f"p{p}_s"] = round(float(np.percentile(every, p)), 3)
+        row["max_s"] = round(float(every.max()), 3)
+        errors = np.array(out["tracking"])
+        errors = errors[np.isfinite(errors)]
+        if errors.size:
+            row["tracking_error_mean_veh"] = round(float(errors.mean()), 4)
+            row["tracking_error_max_veh"] = round(float(errors.max()), 4)
+        if "avg_total_min" in out:
+            row["avg_total_min"] = round(out["avg_total_min"], 3)
+            row["steps"] = out["steps"]
     if "peak_mb" in out:
         row["peak_mb"] = round(out["peak_mb"], 0)
     return row
@@ -277,11 +301,20 @@ def main(argv: list[str] | None = None) -> int:
     cols = ["case", "grid", "horizon", "route", "variables", "constraints", "nonzeros", "compile_s",
             "first_solve_s", "setup_s", "solve_s", "command_s", "total_s", "re_solves", "iterations", "objective",
             "peak_mb", "status"]
+    loop_cols = ["case", "horizon", "route", "steps", "first_solve_s", "p50_s", "p95_s", "p99_s", "max_s",
+                 "avg_total_min", "tracking_error_mean_veh", "tracking_error_max_veh", "status"]
     print()
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in table:
         print("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
+    loops = [r for r in table if "p50_s" in r]
+    if loops:  # closed loop: the solve-time tail over every solve, and how the plant followed the plans
+        print()
+        print("| " + " | ".join(loop_cols) + " |")
+        print("|" + "---|" * len(loop_cols))
+        for r in loops:
+            print("| " + " | ".join(str(r.get(c, "")) for c in loop_cols) + " |")
     print(f"\nmachine: {machine()}; CSV: {Path(args.out) / 'bench.csv'}")
     return 0
 

@@ -40,7 +40,7 @@ class ProblemSettings:
     # "penalty": rolling horizon, unfulfilled charging at the horizon's end costs
     # `unfulfilled_weight` vehicle-steps each; "hard": S^d(T) - S^c(T) = 0 (open loop).
     fulfilment: str = "penalty"
-    unfulfilled_weight: float | None = None  # default: the horizon length, in steps
+    unfulfilled_weight: float | None = None  # default: see `weight`
     # wdm: a buffered vehicle costs this many times a vehicle in the network
     wdm_buffer_weight: float = 1000.0
     # A transfer costs this many vehicle-steps: breaks the many exact ties between
@@ -69,10 +69,21 @@ class ProblemSettings:
             raise ValueError(f"fulfilment: 'penalty' or 'hard', got {self.fulfilment!r}")
 
     def weight(self, net: Network) -> float:
-        """Cost of an EV unfulfilled at the horizon's end: the horizon plus the longest
-        charge by default, more than any connection can cost, so connecting wins."""
+        """Cost of an EV unfulfilled at the horizon's end, on top of the terminal cost.
+
+        With the terminal cost-to-go (the default) an unconnected EV already
+        costs its whole charge and its travel, so connecting it inside the
+        horizon always pays; a further price per EV would reward the *number*
+        of connections inside the horizon, that is short charges over long
+        ones, and a long-charge EV then waits next to a free charger (measured:
+        with a weight of 1 or 5, for 23-42 steps; README, "The model as
+        implemented"). So the default is 0. Without the terminal cost: the
+        horizon plus the longest charge, more than any connection can cost.
+        """
         if self.unfulfilled_weight is not None:
             return float(self.unfulfilled_weight)
+        if self.terminal_cost:
+            return 0.0
         return float(self.horizon + net.charging_steps.max())
 
 

@@ -80,7 +80,7 @@ class MessageError(ValueError):
 class Spec:
     """How one message field travels: its JSON type, value rule and shape."""
 
-    kind: str  # "int" | "number" | "text" | "network" | "ids" | "array"
+    kind: str  # "int" | "number" | "text" | "network" | "ids" | "edges" | "array"
     rule: str = "count"  # key of _RULES, for "number" and "array"
     axes: tuple = ()  # "array": Dims attribute per axis, or FREE
     ids: str = ""  # "ids": the Dims attribute the ids must equal
@@ -184,6 +184,22 @@ def _check_ids(name, value, s: Spec, dims):
     return tuple(value)
 
 
+def _check_edges(name, value, s: Spec, dims):
+    """Directed (from_id, to_id) region pairs: the order of an edge axis (``E``)."""
+    if not isinstance(value, list):
+        raise MessageError(name, f"expected an array of [from, to] region id pairs, got {_json_type(value)}")
+    for pair in value:
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise MessageError(name, "every edge is a [from, to] pair of region ids")
+        for rid in pair:
+            if isinstance(rid, bool) or not isinstance(rid, (int, str)):
+                raise MessageError(name, f"region id must be an integer or a string, got {_json_type(rid)}")
+    edges = tuple(tuple(pair) for pair in value)
+    if dims is not None and edges != dims.edges:
+        raise MessageError(name, f"does not match the network's {dims.E} edges in their order")
+    return edges
+
+
 def _check_array(name, value, s: Spec, dims):
     """Walk the nested lists level by level (no recursion, so no depth limit)."""
     want = [None if dims is None or axis == FREE else getattr(dims, axis) for axis in s.axes]
@@ -217,6 +233,7 @@ _CHECKS = {
     "text": _check_text,
     "network": _check_text,
     "ids": _check_ids,
+    "edges": _check_edges,
     "array": _check_array,
 }
 
@@ -303,6 +320,8 @@ def _native(name: str, value, s: Spec):
             raise MessageError(name, "not a regular numeric array") from None
     if s.kind == "ids" and isinstance(value, (list, tuple, np.ndarray)):
         return [rid.item() if isinstance(rid, np.generic) else rid for rid in value]
+    if s.kind == "edges" and isinstance(value, (list, tuple, np.ndarray)):
+        return [[rid.item() if isinstance(rid, np.generic) else rid for rid in pair] for pair in value]
     return value
 
 
@@ -311,6 +330,8 @@ def _dims_default(s: Spec, dims: Dims | None):
         return dims.network
     if dims is not None and s.kind == "ids":
         return getattr(dims, s.ids)
+    if dims is not None and s.kind == "edges":
+        return dims.edges
     return _MISSING
 
 

@@ -21,7 +21,7 @@ from .dims import Dims
 
 STATE = "mfd/state@1"
 FORECAST = "mfd/forecast@1"
-COMMAND = "mfd/command@1"
+COMMAND = "mfd/command@2"
 METRICS = "mfd/metrics@1"
 
 
@@ -73,9 +73,13 @@ class ForecastMsg(_Message):
 class CommandMsg(_Message):
     """Coordinator -> simulator: shares to apply in steps valid_from_step..valid_until_step.
 
-    Both ends are inclusive.  The arrays are `mfd_sim.command.PlantCommand`;
-    that the outflow shares of every (r, d, l) sum to 1 is the plant's check
-    (`validate_command`), since it needs the network's edge structure.
+    Both ends are inclusive.  The arrays are `mfd_sim.command.PlantCommand`.
+    Version 2 (perimeter metering): route, charge and exit are shares of each
+    layer's sending flow and sum to *at most* 1 per (region, destination,
+    group); the rest is held in the region (version 1 required a sum of 1).
+    ``edges`` is the order of the ``route`` edge axis.  That the sums stay
+    within 1 is the plant's check (`validate_command`), since it needs the
+    network's edge structure.
     """
 
     SCHEMA: ClassVar[str] = COMMAND
@@ -87,6 +91,7 @@ class CommandMsg(_Message):
     status: str = spec("text")
     objective: float | None = spec("number", rule="objective", nullable=True)
     solve_time_s: float = spec("number")
+    edges: tuple = spec("edges")
     admission: np.ndarray = spec("array", rule="share", axes=("O", "D", "G"))
     route: np.ndarray = spec("array", rule="share", axes=("E", "D", "G"))
     charge: np.ndarray = spec("array", rule="share", axes=("R", "D", "G"))

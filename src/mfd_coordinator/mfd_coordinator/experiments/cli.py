@@ -236,10 +236,12 @@ def compare_rows(table: list[dict], recomputed: list[dict], rtol: float = 1e-9, 
         if k not in rec:
             problems.append(f"{k}: no saved trajectory")
             continue
-        for c in MODEL_COLUMNS + ["solve_time_median_s", "solve_time_max_s", "solve_time_total_s"]:
+        for c in MODEL_COLUMNS + ["solve_time_median_s", "solve_time_p99_s", "solve_time_max_s", "solve_time_total_s"]:
             a, b = r[c], rec[k][c]
             if isinstance(a, bool) or isinstance(b, bool) or isinstance(a, int) and isinstance(b, int):
                 same = a == b
+            elif math.isnan(float(a)) or math.isnan(float(b)):  # a run that never ran on a plan
+                same = math.isnan(float(a)) and math.isnan(float(b))
             else:
                 same = math.isclose(float(a), float(b), rel_tol=rtol, abs_tol=atol)
             if not same:

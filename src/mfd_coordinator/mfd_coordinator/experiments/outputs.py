@@ -52,11 +52,14 @@ MODEL_COLUMNS = [
     "max_queue_veh",
     "max_density_veh_km",
     "conservation_max_rel_error",
+    "tracking_error_mean_veh",
+    "tracking_error_max_veh",
     "solves",
     "solver_failures",
 ]
 TIMING_COLUMNS = [
     "solve_time_median_s",
+    "solve_time_p99_s",
     "solve_time_max_s",
     "solve_time_total_s",
     "build_time_s",
@@ -83,6 +86,8 @@ TRAJECTORY_KEYS = (
     "admitted",
     "exited",
     "conservation_rel_error",
+    "metered",  # vehicles the command held in their regions (sending flow not sent)
+    "tracking_error_veh",  # max over regions of |vehicles after the step - the plan's prediction|; NaN: no plan
     "solved",  # bool: the coordinator solved an LP for this step
     "solve_time_s",  # solver + setup time of that solve (0 where none)
     "source",  # str: solve / plan / fallback-plan / default
@@ -122,6 +127,20 @@ def _median(x: np.ndarray) -> float:
     return float(np.median(x)) if x.size else 0.0
 
 
+def _p99(x: np.ndarray) -> float:
+    return float(np.percentile(x, 99)) if x.size else 0.0
+
+
+def tracking_columns(errors: np.ndarray) -> dict:
+    """Mean and max over the steps that ran on a plan (NaN if none did)."""
+    e = np.asarray(errors, dtype=float)
+    e = e[np.isfinite(e)]
+    return {
+        "tracking_error_mean_veh": float(e.mean()) if e.size else float("nan"),
+        "tracking_error_max_veh": float(e.max()) if e.size else float("nan"),
+    }
+
+
 def metrics_from_trajectory(traj: dict) -> dict:
     """The model and solver-time columns of a row, from a saved trajectory alone."""
     ts_h = float(traj["sampling_time_s"]) / 3600.0
@@ -157,9 +176,11 @@ def metrics_from_trajectory(traj: dict) -> dict:
         "max_queue_veh": float(np.max(traj["in_queues"], initial=0.0)),
         "max_density_veh_km": float(np.max(traj["density"], initial=0.0)),
         "conservation_max_rel_error": float(np.max(traj["conservation_rel_error"], initial=0.0)),
+        **tracking_columns(traj["tracking_error_veh"]),
         "solves": int(solved.sum()),
         "solver_failures": int((solved & np.isin(source, FAILED_SOURCES)).sum()),
         "solve_time_median_s": _median(times),
+        "solve_time_p99_s": _p99(times),
         "solve_time_max_s": float(times.max()) if times.size else 0.0,
         "solve_time_total_s": float(times.sum()),
     }

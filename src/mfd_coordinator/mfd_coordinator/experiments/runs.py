@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 from mfd_sim.network import Network
 
-from ..coordinator import run_closed_loop, run_open_loop
+from ..coordinator import run_closed_loop, run_open_loop, tracking_errors
 from ..solvers import SolverSettings
-from .outputs import FAILED_SOURCES, run_key
+from .outputs import FAILED_SOURCES, run_key, tracking_columns
 
 MODES = ("mpc", "open-loop")
 
@@ -139,6 +139,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
 
     m = res.metrics.as_dict()
     steps = len(res.records)
+    tracking = tracking_errors(net, res.records, res.statuses)
     cols = _step_arrays(spec.mode, res.statuses, steps, horizon)
     times = np.asarray(res.solve_times, dtype=float)
     state = res.final_state
@@ -153,9 +154,11 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         **m,
         "all_exited": bool(demand_over and state.vehicles_present() <= 1e-6 * max(1.0, state.requested)),
         "vehicles_remaining": float(state.vehicles_present()),
+        **tracking_columns(tracking),
         "solves": int(len(times)),
         "solver_failures": int(sum(1 for s in res.statuses if s.source in FAILED_SOURCES)),
         "solve_time_median_s": float(np.median(times)) if times.size else 0.0,
+        "solve_time_p99_s": float(np.percentile(times, 99)) if times.size else 0.0,
         "solve_time_max_s": float(times.max()) if times.size else 0.0,
         "solve_time_total_s": float(times.sum()),
         "build_time_s": float(res.build_time_s),
@@ -180,8 +183,10 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
                 "admitted",
                 "exited",
                 "conservation_rel_error",
+                "metered",
             )
         },
+        "tracking_error_veh": tracking,
         **cols,
         # run metadata (0-d arrays)
         "scenario": spec.scenario,
