@@ -369,7 +369,7 @@ def big_message(kind: str, base: dict, how: str, mb: float):
     if how == "oversize":
         return "message", dumps(base)[:-1] + " " * (MAX_MESSAGE_BYTES + n - len(dumps(base))) + "}"
     if how == "padded-bad":  # valid JSON, several MB of whitespace, one bad value at the end
-        obj["schema"] = obj["schema"].replace("@1", "@9")
+        obj["schema"] = obj["schema"].rpartition("@")[0] + "@9"
         return "schema", dumps(obj)[:-1] + " " * n + "}"
     if how == "long-array":
         obj[array] = [0.5] * (n // 4)
