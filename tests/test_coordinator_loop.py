@@ -390,3 +390,27 @@ def test_a_held_plan_executes_its_later_steps_against_the_predicted_state():
     err = tracking_errors(net, res.records, res.statuses)
     assert [s.source for s in res.statuses[:6]] == ["solve", "plan", "plan"] * 2
     assert np.isfinite(err).all() and err.max() <= 1e-6 * res.metrics.vehicles_requested
+
+
+def test_runs_on_the_lp_model_follow_the_plans_own_prediction():
+    # Rolling horizon on the LP's own model (each step's state is the plan's
+    # prediction) and the open-loop plan's own trajectory: vehicles are conserved
+    # and, without congestion, the plant (which executes the first planned step
+    # exactly) gives the same run as the model.
+    from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
+
+    net = grid2(groups=EVS, mean=900.0, chargers=(5, 5, 5, 5))
+    sc = net.scenario("s")
+    model = run_on_lp_model(net, sc, "proposed", horizon=6)
+    plant = run_closed_loop(net, sc, "proposed", horizon=6)
+    for res in (model, plant):
+        assert res.metrics.conservation_max_rel_error <= 1e-9
+        assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-9)
+    assert model.metrics.avg_total_min == pytest.approx(plant.metrics.avg_total_min, rel=1e-3)
+    opened = run_open_loop_on_lp_model(net, sc, "proposed", horizon=30)
+    plan = opened.statuses[0]
+    assert plan.source == "solve" and opened.metrics.conservation_max_rel_error <= 1e-9
+    # the records are the plan's own states: vehicles in the network after each step
+    coord_plan_n = [r.in_network for r in opened.records]
+    assert opened.metrics.vehicles_exited == pytest.approx(opened.metrics.vehicles_requested, rel=1e-6)
+    assert len(coord_plan_n) <= 30

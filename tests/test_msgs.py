@@ -77,7 +77,7 @@ def make(kind, dims=DIMS, seed=0):
             network=dims.network, valid_from_step=7, valid_until_step=7, strategy="proposed", horizon=60,
             status="optimal", objective=-1 / 3, solve_time_s=0.125, edges=dims.edges,
             admission=shares(O, D, G), route=shares(E, D, G), charge=shares(R, D, G),
-            exit=shares(D), queue_release=shares(R, D, G),
+            exit=shares(D), queue_release=shares(R, D, G), connect=shares(R, D, G),
         )  # fmt: skip
     return MetricsMsg(
         network=dims.network, step=7, in_network=1 / 3, in_buffers=2.0, in_queues=0.0, on_chargers=1e9,

@@ -253,6 +253,21 @@ def test_queue_release_share_is_applied():
     assert plant.state.queue.sum() == pytest.approx(3.0)
 
 
+def test_connect_share_sends_the_rest_of_the_arrivals_to_the_queue():
+    # 10 EVs in the region (T_s = 36 s, rho 10: all send 0.6 -> 6 arrive at the
+    # station); 50 chargers free, connect share 0.25: 1.5 connect, 4.5 queue.
+    net = network_from_dict(single_dict(groups=ev_groups(3)))
+    n = np.zeros((1, 1, 2))
+    n[0, 0, 1] = 10.0
+    plant = plant_with(net, n=n)
+    cmd = default_command(net)
+    cmd.connect[...] = 0.25
+    rec = plant.step(cmd)
+    assert rec.connected == pytest.approx(1.5)
+    assert plant.state.queue.sum() == pytest.approx(4.5)
+    assert plant.state.n.sum() == pytest.approx(4.0)
+
+
 def test_region_without_station_turns_every_ev_back():
     net = network_from_dict(
         single_dict(groups=ev_groups(3), region={"chargers": 0, "queue": 0}, sampling_time_s=60)

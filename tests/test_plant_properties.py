@@ -104,7 +104,7 @@ def random_command(net, rng) -> PlantCommand:
 
     route, charge, exit_ = shares((E, D, G)), shares((R, D, G)), shares(D)
     charge[:, :, 0] = 0.0
-    cmd = PlantCommand(admission((O, D, G)), route, charge, exit_, admission((R, D, G)))
+    cmd = PlantCommand(admission((O, D, G)), route, charge, exit_, admission((R, D, G)), admission((R, D, G)))
     total = outflow_share_sum(net, cmd)
     # an (r, d, l) whose shares all came out 0 falls back to the default's
     dflt = default_command(net)

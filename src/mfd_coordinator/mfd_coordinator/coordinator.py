@@ -93,7 +93,7 @@ class Coordinator:
             st.solver_status = f"bad plan: {err}"
             return None, st
         predicted = res.values["n"] @ self.cpb.layout.layer_region.T
-        return Plan(state.step, cmds, res.objective, res.status, predicted), st
+        return Plan(state.step, cmds, res.objective, res.status, predicted, res.values), st
 
     def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
         held = self.plan.command_at(state.step, state) if self.plan is not None else None

@@ -13,9 +13,11 @@ comes (``execution="measured"``: the plan's flows in vehicles, applied as
 ``min(plan, what is there)``).  Denominators:
 
 * route / charge / exit: S_rdl of the basis; a planned zero is a hold (share 0);
-* queue release: the planned releases over the basis queue (1 where the basis
-  queue is empty: there is nothing to hold, and a queued EV met there anyway
-  connects as soon as a charger is free);
+* connections: the planned ones are served from the step's arrivals first
+  (``connect``: their share of the arrivals, 1 where none arrive), the rest
+  from the queue (``queue_release``: their share of the basis queue, 1 where
+  the basis queue is empty: there is nothing to hold, and a queued EV met
+  there anyway connects as soon as a charger is free);
 * admission: planned admissions over the vehicles available at the origin
   (buffer + the step's demand), 1 where none are.
 
@@ -52,6 +54,7 @@ class Plan:
     objective: float
     status: str
     predicted_vehicles: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (H, R) after each step
+    values: dict = field(default_factory=dict, repr=False)  # the LP solution, per variable (H, ...)
 
     def command_at(self, step: int, state: PlantState | None = None) -> PlantCommand | None:
         """The planned command for `step`; None outside the plan or if it cannot be made valid.
@@ -107,6 +110,10 @@ class PlannedCommands(Sequence):
         self._admit_all = admit_all
         self._cache: dict[int, PlantCommand] = {}
 
+    @property
+    def layout(self) -> Layout:
+        return self._lay
+
     def __len__(self) -> int:
         return len(self._flows["admit"])
 
@@ -132,27 +139,6 @@ class PlannedCommands(Sequence):
             self._cache[j] = self._build(j, {k: v[j] for k, v in self._basis.items()})
         return self._cache[j]
 
-    def _from_queue(self, f: dict, queue: np.ndarray) -> np.ndarray:
-        """(V,) queued EVs to release so that the plant connects what the plan connects.
-
-        The plant releases queued EVs first, then connects the same fraction
-        f_r of every layer's arrivals to the chargers left in region r. The plan
-        connects conn_v of layer v, from arrivals ch_v and queue Q_v in any mix;
-        releasing conn_v - f_r ch_v from the queue reproduces it exactly when
-        f_r = min_v conn_v / ch_v is also what the plant finds (the chargers are
-        full after the step, or f_r = 1), and no layer needs more from its queue
-        than it has.
-        """
-        lay = self._lay
-        conn, ch = f["connect"], f["to_station"]
-        frac = np.ones(lay.R)
-        arriving = ch > ZERO_FLOW
-        np.minimum.at(frac, lay.ev_region_index[arriving], conn[arriving] / ch[arriving])
-        need = np.zeros(lay.R)  # the fraction of arrivals the queues' contents force
-        np.maximum.at(need, lay.ev_region_index[arriving], (conn[arriving] - queue[arriving]) / ch[arriving])
-        frac = np.clip(np.maximum(frac, need), 0.0, 1.0)[lay.ev_region_index]
-        return np.clip(conn - frac * ch, 0.0, queue)
-
     def _build(self, j: int, basis: dict) -> PlantCommand:
         net, lay = self.net, self._lay
         R, D, G, E, O = lay.R, lay.D, lay.G, lay.E, lay.O
@@ -162,8 +148,11 @@ class PlannedCommands(Sequence):
         charge = np.zeros(R * D * G)
         charge[lay.ev_layers] = _ratio(f["to_station"], send[lay.ev_layers], 0.0)
         exit_ = _ratio(f["exit"], send[lay.exit_layers], 0.0)
+        direct = np.minimum(f["connect"], f["to_station"])
+        connect = np.ones(R * D * G)
+        connect[lay.ev_layers] = _ratio(direct, f["to_station"], 1.0)
         queue_release = np.ones(R * D * G)
-        queue_release[lay.ev_layers] = _ratio(self._from_queue(f, basis["queue"]), basis["queue"], 1.0)
+        queue_release[lay.ev_layers] = _ratio(f["connect"] - direct, basis["queue"], 1.0)
         available = basis["buffer"] + basis["demand"]
         admission = np.ones(O * D * G) if self._admit_all else _ratio(f["admit"], available, 1.0)
         cmd = PlantCommand(
@@ -172,6 +161,7 @@ class PlannedCommands(Sequence):
             charge=charge.reshape(R, D, G),
             exit=exit_,
             queue_release=queue_release.reshape(R, D, G),
+            connect=connect.reshape(R, D, G),
         )
         # shares above 1 (the plan sends more than the basis has) are scaled
         # down, the solver's float dust clipped; then the command is exact

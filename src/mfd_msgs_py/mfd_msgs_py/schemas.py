@@ -97,6 +97,7 @@ class CommandMsg(_Message):
     charge: np.ndarray = spec("array", rule="share", axes=("R", "D", "G"))
     exit: np.ndarray = spec("array", rule="share", axes=("D",))
     queue_release: np.ndarray = spec("array", rule="share", axes=("R", "D", "G"))
+    connect: np.ndarray = spec("array", rule="share", axes=("R", "D", "G"))
 
     @staticmethod
     def cross_check(values: dict) -> None:

@@ -10,7 +10,9 @@ measured state differs from the one it was planned on:
 * ``charge[r, d, l]``: share of the sending flow of (r, d, l), l >= 1, that
   heads for the charging station of r;
 * ``exit[d]``: share of the group-0 sending flow of destination region d that exits;
-* ``queue_release[r, d, l]``: share of the charging queue released to chargers.
+* ``queue_release[r, d, l]``: share of the charging queue released to chargers;
+* ``connect[r, d, l]``: share of the EVs arriving at r's station that connect
+  at once (while chargers are free); the rest join the queue.
 
 The sending flow of a layer is its proportional part of the region's MFD
 outflow, S_rdl = (n_rdl / n_hat_r) Q(rho_hat_r) T_s (`model.sending_flow`).
@@ -40,12 +42,13 @@ class PlantCommand:
     charge: np.ndarray  # (R, D, G); group 0 column is 0
     exit: np.ndarray  # (D,)
     queue_release: np.ndarray  # (R, D, G)
+    connect: np.ndarray  # (R, D, G); group 0 never arrives at a station
 
     def copy(self) -> "PlantCommand":
         return PlantCommand(*(np.array(a, dtype=float, copy=True) for a in self.arrays()))
 
     def arrays(self):
-        return (self.admission, self.route, self.charge, self.exit, self.queue_release)
+        return (self.admission, self.route, self.charge, self.exit, self.queue_release, self.connect)
 
 
 def command_shapes(net: Network) -> dict[str, tuple]:
@@ -56,6 +59,7 @@ def command_shapes(net: Network) -> dict[str, tuple]:
         "charge": (R, D, G),
         "exit": (D,),
         "queue_release": (R, D, G),
+        "connect": (R, D, G),
     }
 
 
@@ -81,7 +85,8 @@ def default_command(net: Network) -> PlantCommand:
     No control: admit everything the origins can take; every vehicle follows
     its shortest path (hop count, ties to the lowest id); group 0 exits at its
     destination; an EV charges at the station of the region it is in (the
-    nearest one) and queued EVs are connected as soon as a charger is free.
+    nearest one), connecting at once if a charger is free, and queued EVs are
+    connected as soon as a charger is free.
     """
     R, D, G = net.n_regions, len(net.destinations), net.n_groups
     shapes = command_shapes(net)
@@ -97,6 +102,7 @@ def default_command(net: Network) -> PlantCommand:
         charge=charge,
         exit=exit_,
         queue_release=np.ones(shapes["queue_release"]),
+        connect=np.ones(shapes["connect"]),
     )
 
 

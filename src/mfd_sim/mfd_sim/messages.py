@@ -50,10 +50,11 @@ def command_from_msg(msg: CommandMsg) -> PlantCommand:
         charge=np.array(msg.charge, dtype=float),
         exit=np.array(msg.exit, dtype=float),
         queue_release=np.array(msg.queue_release, dtype=float),
+        connect=np.array(msg.connect, dtype=float),
     )
 
 
-COMMAND_ARRAYS = ("admission", "route", "charge", "exit", "queue_release")
+COMMAND_ARRAYS = ("admission", "route", "charge", "exit", "queue_release", "connect")
 
 
 def command_text(

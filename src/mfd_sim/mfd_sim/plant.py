@@ -11,8 +11,9 @@ One `Plant.step` advances one sampling interval T_s:
 3. transfers over a boundary are scaled down to B_rj * T_s; admissions to the
    origin's entry capacity B_o^entry * T_s (same law, receiving = origin);
 4. at each station, queued EVs are released to free chargers as commanded,
-   arriving EVs take the chargers left, then the queue up to Q_bar; the rest
-   stay in the network (turned back);
+   arriving EVs take the chargers left (as many as the command connects at
+   once), the others join the queue up to Q_bar; the rest stay in the network
+   (turned back);
 5. a region never exceeds jam density: EVs whose charge ends while their
    region has no room stay connected one more step, and inflows (transfers in,
    admissions) are scaled down to the room left;
@@ -199,7 +200,8 @@ class Plant:
         want_q = s.queue * cmd.queue_release
         wq = want_q * _scale_to(free, want_q.sum(axis=(1, 2)))[:, None, None]
         free = np.maximum(free - wq.sum(axis=(1, 2)), 0.0)
-        rc = to_station * _scale_to(free, to_station.sum(axis=(1, 2)))[:, None, None]
+        want_c = to_station * cmd.connect
+        rc = want_c * _scale_to(free, want_c.sum(axis=(1, 2)))[:, None, None]
         rest = to_station - rc
         q_room = np.maximum(net.queue - (s.queue - wq).sum(axis=(1, 2)), 0.0)
         rq = rest * _scale_to(q_room, rest.sum(axis=(1, 2)))[:, None, None]

@@ -1,7 +1,7 @@
 """`mfd-experiment` (run the case study) and `mfd-report` (recompute it from disk).
 
     mfd-experiment [--config PATH] [--scenarios light,moderate,heavy]
-                   [--strategies proposed,wdm,nc,sp] [--mode mpc|open-loop]
+                   [--strategies proposed,wdm,nc,sp] [--mode mpc|open-loop|mpc-lp|open-loop-lp]
                    [--horizon H] [--control-period M] [--solver ROUTE]
                    [--time-limit S] [--jobs N] [--seed S] [--max-steps K]
                    [--no-progress] [--no-figures] --out DIR
@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--strategies", type=_names, metavar="LIST", default=list(STRATEGIES),
                     help=f"comma-separated, from {','.join(STRATEGIES)} (default: all)")
     ap.add_argument("--mode", choices=MODES, default="mpc",
-                    help="mpc: rolling horizon (default); open-loop: one solve over the whole run")
+                    help="mpc: rolling horizon (default); open-loop: one solve over the whole run; mpc-lp / "
+                    "open-loop-lp: the same on the LP's own model instead of the plant (its own prediction)")
     ap.add_argument("--horizon", type=_positive_int, metavar="H",
                     help=f"prediction horizon in steps (default: {DEFAULT_HORIZON} for mpc, the run length for open-loop)")
     ap.add_argument("--control-period", type=_positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mfd-experiment: {err}", file=sys.stderr)
         return 2
     seed_everything(args.seed)
-    horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode == "mpc" else None)
+    horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps, args.seed)
         for sc in scenarios

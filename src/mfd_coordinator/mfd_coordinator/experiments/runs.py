@@ -25,10 +25,12 @@ from tqdm import tqdm
 from mfd_sim.network import Network
 
 from ..coordinator import run_closed_loop, run_open_loop, tracking_errors
+from ..lp_model import run_on_lp_model, run_open_loop_on_lp_model
 from ..solvers import SolverSettings
 from .outputs import FAILED_SOURCES, run_key, tracking_columns
 
-MODES = ("mpc", "open-loop")
+# mpc-lp / open-loop-lp: the same runs on the LP's own model instead of the plant (lp_model.py)
+MODES = ("mpc", "open-loop", "mpc-lp", "open-loop-lp")
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,7 @@ def _step_arrays(mode: str, statuses: list, steps: int, horizon: int) -> dict:
     times = np.zeros(steps)
     source = np.full(steps, "plan", dtype=object)
     status = np.full(steps, "", dtype=object)
-    if mode == "mpc":
+    if mode.startswith("mpc"):
         for i, st in enumerate(statuses[:steps]):
             source[i] = st.source
             status[i] = st.solver_status
@@ -123,18 +125,18 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         )
 
     t0 = time.perf_counter()
-    if spec.mode == "mpc":
+    if spec.mode in ("mpc", "mpc-lp"):
         horizon = int(spec.horizon or 60)
-        res = run_closed_loop(
-            net, scenario, spec.strategy, horizon, spec.control_period, solver, max_steps=limit, on_step=on_step
-        )
+        run = run_closed_loop if spec.mode == "mpc" else run_on_lp_model
+        res = run(net, scenario, spec.strategy, horizon, spec.control_period, solver, max_steps=limit, on_step=on_step)
     else:
         run_net = net
         if limit < net.max_steps:  # open loop runs to max_run_min: shorten the run instead
             run_net = dataclasses.replace(net, max_run_min=limit * net.sampling_time_s / 60.0)
         horizon = int(spec.horizon or run_net.max_steps)
         report("solving", horizon=horizon)
-        res = run_open_loop(run_net, scenario, spec.strategy, horizon, solver, on_step=on_step)
+        run = run_open_loop if spec.mode == "open-loop" else run_open_loop_on_lp_model
+        res = run(run_net, scenario, spec.strategy, horizon, solver, on_step=on_step)
     wall = time.perf_counter() - t0
 
     m = res.metrics.as_dict()
@@ -149,7 +151,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         "strategy": spec.strategy,
         "mode": spec.mode,
         "horizon": horizon,
-        "control_period": spec.control_period if spec.mode == "mpc" else horizon,
+        "control_period": spec.control_period if spec.mode.startswith("mpc") else horizon,
         "solver": spec.solver,
         **m,
         "all_exited": bool(demand_over and state.vehicles_present() <= 1e-6 * max(1.0, state.requested)),

@@ -1,0 +1,142 @@
+"""The coordinator's own prediction: runs on the LP's model instead of the plant.
+
+The paper describes no simulator apart from its optimiser, so its figures are
+most likely the optimiser's own trajectory. To show which differences between
+such figures and ours come from the plant, a run can step on the LP's model:
+each step's state is the one the plan in force predicted for it (its flows
+below the MFD, its per-layer bounds), not the plant's.
+
+* `run_on_lp_model(..., control_period=M)`: a rolling horizon on the LP's
+  model; every M steps the coordinator re-solves from the predicted state.
+* `run_open_loop_on_lp_model`: the open-loop plan's own trajectory (one solve
+  over the whole run, hard EV fulfilment), step by step.
+
+The records are built like the plant's (`StepRecord`), so `summarise` gives
+the same metrics. A step without a plan (a failed solve with nothing to fall
+back on) is left to the plant under its default command.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mfd_sim.metrics import summarise
+from mfd_sim.model import demand_series, region_density, sending_flow
+from mfd_sim.network import Network, Scenario
+from mfd_sim.plant import Plant, PlantState, StepRecord
+from mfd_sim.runner import run_is_over
+
+from .coordinator import ClosedLoopResult, Coordinator, _solve_times
+from .plan import Plan
+from .problem import ProblemSettings
+from .solvers import SolverSettings
+
+
+def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarray) -> tuple[PlantState, StepRecord]:
+    """The state after `state.step` as the plan predicts it, and the step's record."""
+    v = {k: np.maximum(a[state.step - plan.start_step], 0.0) for k, a in plan.values.items()}
+    lay = plan.commands.layout
+    R, D, G = lay.R, lay.D, lay.G
+    ev = np.zeros(lay.M)
+
+    def per_layer(flat_ev):  # (V,) EV layers -> (R, D, G)
+        a = ev.copy()
+        a[lay.ev_layers] = flat_ev
+        return a.reshape(R, D, G)
+
+    conn, held = per_layer(v["connect"]), per_layer(v["held"])
+    release = np.zeros_like(state.release)
+    release[..., :-1] = state.release[..., 1:]
+    release[..., 0] += held
+    for g in range(1, G):
+        release[:, :, g, net.charging_steps[g] - 1] += conn[:, :, g]
+    n = v["n"].reshape(R, D, G)
+    new = PlantState(
+        step=state.step + 1,
+        n=n,
+        buffer=v["buffer"].reshape(state.buffer.shape),
+        queue=per_layer(v["queue"]),
+        release=release,
+        requested=state.requested + float(demand.sum()),
+        exited=state.exited + float(v["exit"].sum()),
+        ev_requested=state.ev_requested + float(demand[:, :, 1:].sum()),
+        connected=state.connected + float(conn.sum()),
+    )
+    out = (v["transfer"] @ lay.edge_out.T + v["to_station"] @ lay.ev_to_layer.T + v["exit"] @ lay.exit_to_layer.T)
+    present = new.vehicles_present() + new.exited
+    rec = StepRecord(
+        step=state.step,
+        demand=float(demand.sum()),
+        admitted=float(v["admit"].sum()),
+        exited=float(v["exit"].sum()),
+        transferred=float(v["transfer"].sum()),
+        connected=float(conn.sum()),
+        released=float(state.release[..., 0].sum() - held.sum()),
+        turned_back=0.0,
+        held_release=float(held.sum()),
+        boundary_limited=0,
+        metered=float(max(sending_flow(net, state.n).sum() - out.sum(), 0.0)),
+        density=region_density(net, n),
+        queue=new.queue.sum(axis=(1, 2)),
+        charging=new.release.sum(axis=(1, 2, 3)),
+        in_network=float(n.sum()),
+        in_buffers=float(new.buffer.sum()),
+        in_queues=float(new.queue.sum()),
+        on_chargers=float(new.release.sum()),
+        conservation_rel_error=abs(present - new.requested) / max(1.0, new.requested),
+        exits_by_destination=v["exit"].copy(),
+    )
+    return new, rec
+
+
+def _run(net: Network, scenario: Scenario, coord: Coordinator, limit: int, on_step=None) -> ClosedLoopResult:
+    plant = Plant(net, scenario)  # the state, and the default command where there is no plan
+    records, statuses = [], []
+    while plant.state.step < limit and not run_is_over(net, scenario, plant.state):
+        k = plant.state.step
+        forecast = demand_series(net, scenario, k, coord.horizon)
+        cmd = coord.command(plant.state, forecast)
+        st = coord.last_status
+        plan = coord.plan
+        if st.source != "default" and plan is not None and plan.command_at(k) is not None:
+            plant.state, rec = predicted_step(net, plan, plant.state, plant.demand(k))
+            st.predicted = rec.density * net.length_km
+        else:
+            rec = plant.step(cmd)
+        records.append(rec)
+        statuses.append(st)
+        if on_step is not None:
+            on_step(rec, st)
+    return ClosedLoopResult(
+        records, summarise(net, records), statuses, plant.state, coord.build_time_s, _solve_times(statuses)
+    )
+
+
+def run_on_lp_model(
+    net: Network,
+    scenario: Scenario,
+    strategy: str = "proposed",
+    horizon: int = 60,
+    control_period: int = 1,
+    solver: SolverSettings | None = None,
+    max_steps: int | None = None,
+    on_step=None,
+) -> ClosedLoopResult:
+    """Rolling horizon on the LP's own model: each step's state is the plan's prediction."""
+    coord = Coordinator(net, strategy, horizon, control_period, solver)
+    return _run(net, scenario, coord, net.max_steps if max_steps is None else max_steps, on_step)
+
+
+def run_open_loop_on_lp_model(
+    net: Network,
+    scenario: Scenario,
+    strategy: str = "proposed",
+    horizon: int | None = None,
+    solver: SolverSettings | None = None,
+    on_step=None,
+) -> ClosedLoopResult:
+    """The open-loop plan's own trajectory (one solve, demand known, hard fulfilment)."""
+    H = horizon or net.max_steps
+    coord = Coordinator(net, solver=solver, problem=ProblemSettings(horizon=H, strategy=strategy, fulfilment="hard"))
+    coord.control_period = H + 1
+    return _run(net, scenario, coord, min(H, net.max_steps), on_step)
