@@ -268,6 +268,23 @@ def test_open_loop_mode(config, tmp_path):
     assert not (out / "times.png").exists()
 
 
+def test_lp_model_modes_and_measured_execution(config, tmp_path):
+    # the same run on the plant and on the LP's own model, and a held plan executed
+    # against the measured state: all complete, conserve vehicles and recompute
+    rows = {}
+    for name, extra in (("plant", []), ("lp", ["--mode", "mpc-lp"]), ("measured", ["--execution", "measured"])):
+        out = tmp_path / name
+        assert cli.main(["--config", str(config), "--scenarios", "light", "--strategies", "proposed",
+                         "--horizon", "6", "--control-period", "2", "--out", str(out), "--no-progress",
+                         "--no-figures", *extra]) == 0
+        (rows[name],) = outputs.read_metrics_csv(out / "metrics.csv")
+        assert cli.compare_rows([rows[name]], cli.recompute_rows(out)) == []
+        assert rows[name]["all_exited"] is True and rows[name]["conservation_max_rel_error"] <= 1e-9
+    assert rows["lp"]["mode"] == "mpc-lp"
+    assert rows["lp"]["tracking_error_max_veh"] <= 1e-9  # on its own model a plan is followed exactly
+    assert json.loads((tmp_path / "measured" / "run_info.json").read_text())["options"]["execution"] == "measured"
+
+
 def test_a_failed_run_is_reported_and_the_rest_still_written(config, tmp_path, monkeypatch, capsys):
     real = runs.run_closed_loop
 

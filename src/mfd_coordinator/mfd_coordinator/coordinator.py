@@ -158,9 +158,14 @@ def run_closed_loop(
     max_steps: int | None = None,
     on_step=None,
     coordinator: Coordinator | None = None,
+    execution: str = "predicted",
 ) -> ClosedLoopResult:
-    """Rolling horizon on the plant: measure, solve every `control_period` steps, apply."""
-    coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver)
+    """Rolling horizon on the plant: measure, solve every `control_period` steps, apply.
+
+    `execution`: the basis of a held plan's shares (`plan.py`), its predicted
+    states or the measured ones.
+    """
+    coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver, execution=execution)
     plant = Plant(net, scenario)
     records, statuses = [], []
     limit = net.max_steps if max_steps is None else max_steps

@@ -121,8 +121,13 @@ def run_on_lp_model(
     solver: SolverSettings | None = None,
     max_steps: int | None = None,
     on_step=None,
+    execution: str = "predicted",
 ) -> ClosedLoopResult:
-    """Rolling horizon on the LP's own model: each step's state is the plan's prediction."""
+    """Rolling horizon on the LP's own model: each step's state is the plan's prediction.
+
+    (`execution` is accepted for symmetry with `run_closed_loop`; on the LP's
+    model the measured state is the predicted one.)
+    """
     coord = Coordinator(net, strategy, horizon, control_period, solver)
     return _run(net, scenario, coord, net.max_steps if max_steps is None else max_steps, on_step)
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from mfd_sim.network import ConfigError, load_network, packaged_config
 
+from ..plan import EXECUTIONS
 from ..problem import STRATEGIES
 from ..solvers import ROUTES
 from . import figures as figs
@@ -106,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--control-period", type=_positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
                     help="mpc: re-solve every M steps, executing the plan in between "
                     f"(default: {DEFAULT_CONTROL_PERIOD})")
+    ap.add_argument("--execution", choices=EXECUTIONS, default="predicted",
+                    help="mpc with M > 1: a held plan's later steps as shares of the sending flow at the state the "
+                    "plan predicted (predicted, default) or at the measured state (measured: the planned vehicles, "
+                    "min(plan, what is there))")
     ap.add_argument("--solver", choices=ROUTES, default="highs", metavar="ROUTE",
                     help=f"solver route, one of {', '.join(ROUTES)} (default: highs)")
     ap.add_argument("--time-limit", type=_positive_float, metavar="S",
@@ -144,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     seed_everything(args.seed)
     horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
     specs = [
-        RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps, args.seed)
+        RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps, args.seed,
+                args.execution)
         for sc in scenarios
         for st in args.strategies
     ]
@@ -165,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             "mode": args.mode,
             "horizon": horizon,
             "control_period": args.control_period,
+            "execution": args.execution,
             "solver": args.solver,
             "time_limit_s": args.time_limit,
             "jobs": jobs,

@@ -44,6 +44,7 @@ class RunSpec:
     time_limit_s: float | None = None  # per solve; None: the solver's default
     max_steps: int | None = None  # cap on plant steps (None: the config's max_run_min)
     seed: int = 0
+    execution: str = "predicted"  # mpc: the basis of a held plan's shares (plan.py)
 
     @property
     def key(self) -> str:
@@ -128,7 +129,8 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     if spec.mode in ("mpc", "mpc-lp"):
         horizon = int(spec.horizon or 60)
         run = run_closed_loop if spec.mode == "mpc" else run_on_lp_model
-        res = run(net, scenario, spec.strategy, horizon, spec.control_period, solver, max_steps=limit, on_step=on_step)
+        res = run(net, scenario, spec.strategy, horizon, spec.control_period, solver, max_steps=limit,
+                  on_step=on_step, execution=spec.execution)
     else:
         run_net = net
         if limit < net.max_steps:  # open loop runs to max_run_min: shorten the run instead
