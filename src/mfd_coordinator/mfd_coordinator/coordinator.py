@@ -96,13 +96,14 @@ class Coordinator:
         return Plan(state.step, cmds, res.objective, res.status, predicted, res.values), st
 
     def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
-        held = self.plan.command_at(state.step, state) if self.plan is not None else None
         due = (
-            held is None
+            self.plan is None
             or self._last_solve_step is None
             or state.step - self._last_solve_step >= self.control_period
         )
-        if not due:
+        # a plan's command is built only when it is applied (or fallen back on)
+        held = None if due else self.plan.command_at(state.step, state)
+        if held is not None:
             self.last_status = StepStatus(state.step, "plan", predicted=self.plan.predicted_at(state.step))
             return held
         plan, st = self.solve(state, forecast)
@@ -112,6 +113,7 @@ class Coordinator:
             st.predicted = plan.predicted_at(state.step)
             self.last_status = st
             return plan.commands[0]
+        held = self.plan.command_at(state.step, state) if self.plan is not None else None
         st.source = "fallback-plan" if held is not None else "default"
         if held is not None:
             st.predicted = self.plan.predicted_at(state.step)
@@ -127,7 +129,6 @@ class ClosedLoopResult:
     final_state: PlantState
     build_time_s: float = 0.0
     solve_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
 
 
 def tracking_errors(net: Network, records: list[StepRecord], statuses: list) -> np.ndarray:
