@@ -167,13 +167,23 @@ def run_closed_loop(
     states or the measured ones.
     """
     coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver, execution=execution)
+    return control_loop(net, scenario, coord, net.max_steps if max_steps is None else max_steps, on_step)
+
+
+def control_loop(net: Network, scenario: Scenario, coord: Coordinator, limit: int, on_step=None,
+                 advance=None) -> ClosedLoopResult:
+    """Measure, ask `coord` for a command, advance, until the run is over or `limit` steps.
+
+    `advance(plant, command, coord) -> StepRecord` moves the state on; by
+    default the plant applies the command (`lp_model` advances on the LP's
+    own prediction instead).
+    """
     plant = Plant(net, scenario)
     records, statuses = [], []
-    limit = net.max_steps if max_steps is None else max_steps
     while plant.state.step < limit and not run_is_over(net, scenario, plant.state):
         forecast = demand_series(net, scenario, plant.state.step, coord.horizon)
         cmd = coord.command(plant.state, forecast)
-        rec = plant.step(cmd)
+        rec = plant.step(cmd) if advance is None else advance(plant, cmd, coord)
         records.append(rec)
         statuses.append(coord.last_status)
         if on_step is not None:

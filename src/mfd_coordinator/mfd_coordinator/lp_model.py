@@ -20,13 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfd_sim.metrics import summarise
-from mfd_sim.model import demand_series, region_density, sending_flow
+from mfd_sim.model import region_density, sending_flow
 from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
-from mfd_sim.runner import run_is_over
 
-from .coordinator import ClosedLoopResult, Coordinator, _solve_times
+from .coordinator import ClosedLoopResult, Coordinator, control_loop
 from .plan import Plan
 from .problem import ProblemSettings
 from .solvers import SolverSettings
@@ -89,27 +87,14 @@ def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarr
     return new, rec
 
 
-def _run(net: Network, scenario: Scenario, coord: Coordinator, limit: int, on_step=None) -> ClosedLoopResult:
-    plant = Plant(net, scenario)  # the state, and the default command where there is no plan
-    records, statuses = [], []
-    while plant.state.step < limit and not run_is_over(net, scenario, plant.state):
-        k = plant.state.step
-        forecast = demand_series(net, scenario, k, coord.horizon)
-        cmd = coord.command(plant.state, forecast)
-        st = coord.last_status
-        plan = coord.plan
-        if st.source != "default" and plan is not None and plan.command_at(k) is not None:
-            plant.state, rec = predicted_step(net, plan, plant.state, plant.demand(k))
-            st.predicted = rec.density * net.length_km
-        else:
-            rec = plant.step(cmd)
-        records.append(rec)
-        statuses.append(st)
-        if on_step is not None:
-            on_step(rec, st)
-    return ClosedLoopResult(
-        records, summarise(net, records), statuses, plant.state, coord.build_time_s, _solve_times(statuses)
-    )
+def _advance_on_model(plant: Plant, cmd, coord: Coordinator) -> StepRecord:
+    """The plan's prediction for the step becomes the state; no plan: the plant decides."""
+    k, plan, st = plant.state.step, coord.plan, coord.last_status
+    if st.source == "default" or plan is None or plan.command_at(k) is None:
+        return plant.step(cmd)
+    plant.state, rec = predicted_step(plant.net, plan, plant.state, plant.demand(k))
+    st.predicted = rec.density * plant.net.length_km
+    return rec
 
 
 def run_on_lp_model(
@@ -129,7 +114,8 @@ def run_on_lp_model(
     model the measured state is the predicted one.)
     """
     coord = Coordinator(net, strategy, horizon, control_period, solver)
-    return _run(net, scenario, coord, net.max_steps if max_steps is None else max_steps, on_step)
+    limit = net.max_steps if max_steps is None else max_steps
+    return control_loop(net, scenario, coord, limit, on_step, advance=_advance_on_model)
 
 
 def run_open_loop_on_lp_model(
@@ -144,4 +130,4 @@ def run_open_loop_on_lp_model(
     H = horizon or net.max_steps
     coord = Coordinator(net, solver=solver, problem=ProblemSettings(horizon=H, strategy=strategy, fulfilment="hard"))
     coord.control_period = H + 1
-    return _run(net, scenario, coord, min(H, net.max_steps), on_step)
+    return control_loop(net, scenario, coord, min(H, net.max_steps), on_step, advance=_advance_on_model)
