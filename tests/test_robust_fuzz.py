@@ -681,7 +681,22 @@ def test_coordinator_refuses_messages_of_several_megabytes(coord_rig, how, mb, t
 
 
 def test_the_fuzz_reached_its_size():
-    """Every part ran (the counts are what docs/robustness.md reports)."""
+    """Every part that ran in this process reached its size (the counts are what docs/robustness.md reports).
+
+    The counts live in this process: under pytest-xdist the parts may run in
+    other workers, so each part is checked where it ran, and the totals only
+    where all of them ran.
+    """
+    parts = {"simulator": ("sim-topic", BATCH), "simulator (callback)": ("sim-direct", DIRECT_BATCH),
+             "coordinator": ("coord-topic", BATCH), "coordinator (callback)": ("coord-direct", DIRECT_BATCH)}
+    ran = {node: sum(COUNTS[node].values()) for node in parts if node in COUNTS}
+    if not ran:
+        pytest.skip("no fuzz part ran in this worker")
+    for node, sent in ran.items():
+        part, batch = parts[node]
+        assert sent >= 0.9 * _budget(part, batch) * batch, (node, sent)
+    if len(ran) < len(parts):
+        return
     total = sum(sum(c.values()) for c in COUNTS.values())
     assert total >= 0.9 * TOTAL, (total, TOTAL)
     cats = Counter()
