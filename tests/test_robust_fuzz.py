@@ -529,7 +529,7 @@ def test_simulator_refuses_messages_of_several_megabytes(sim_rig, how, mb):
     field, text = big_message("command", rig.base(), how, mb)
     snap = rig.snapshot()
     _send_all(rig, rig.sim, [(f"big-{how}", field, text)], lambda t: rig.pub.publish(rig.String(data=t)),
-              lambda: rig.sim.rejected, "command rejected: ", "simulator")
+              lambda: rig.sim.rejected, "command rejected: ", "simulator (big)")
     rig.assert_unchanged(snap)
     rig.apply(rig.random_command())
 
@@ -675,7 +675,7 @@ def test_coordinator_refuses_messages_of_several_megabytes(coord_rig, how, mb, t
     rig.pubs[topic].publish(rig.String(data=text))
     assert rig.ros.spin_until(lambda: rig.coord.rejected == before + 1, SPIN_S), (how, kind)
     assert_clear_refusal(rig.log.lines[-1], f"{kind} rejected: ", field)
-    _count("coordinator", f"{kind}:big-{how}")
+    _count("coordinator (big)", f"{kind}:big-{how}")
     assert rig.snapshot() == snap
     rig.answer()
 
