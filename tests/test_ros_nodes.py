@@ -38,6 +38,7 @@ def _suite(ros, tmp_path, record=True, sim_params=None, coord_params=None):
     sim = ros.add(SimulatorNode(
         context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False, log_every=0,
         min_state_subscribers=2 if record else 1, min_metrics_subscribers=1 if record else 0,
+        min_forecast_subscribers=2 if record else 1, min_command_listeners=1 if record else 0,
         lockstep_timeout_s=30.0, **(sim_params or {})))
     return sim, coord, rec
 

@@ -256,3 +256,20 @@ def test_docs_list_every_parameter():
         section = doc.split(f"#### `{node}`", 1)[1].split("####", 1)[0]
         for p in params:
             assert f"| `{p.name}` |" in section, (node, p.name)
+
+
+def test_missing_steps_of_a_recording_are_named_in_one_line():
+    from mfd_coordinator.bag_eval import RecordedRun, gaps_text, missing_steps
+
+    run = RecordedRun()
+    run.states = {k: object() for k in range(21) if k != 20}
+    run.forecasts = [type("F", (), {"start_step": k})() for k in range(21) if not 6 <= k <= 14]
+    run.commands = {k: object() for k in range(20) if not 6 <= k <= 13}
+    run.metrics = {k: object() for k in range(20)}
+    missing = missing_steps(run, 20)
+    assert missing == {"state": [20], "forecast": list(range(6, 15)), "command": list(range(6, 14))}
+    assert gaps_text(missing) == "state: step 20 missing; forecast: steps 6-14 missing; command: steps 6-13 missing"
+    run.states[20] = object()
+    run.commands.update({k: object() for k in range(6, 14)})
+    run.forecasts += [type("F", (), {"start_step": k})() for k in range(6, 15)]
+    assert missing_steps(run, 20) == {} and missing_steps(run) == {}

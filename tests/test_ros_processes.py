@@ -82,6 +82,29 @@ def test_replay_cli_reevaluates_the_bag(suite_run):
     assert bad.returncode == 2 and bad.stderr.startswith("replay: ")
 
 
+def test_the_suite_bag_is_complete_and_replay_refuses_one_with_a_gap(suite_run, tmp_path):
+    from mfd_coordinator.bag import BagWriter, read_bag
+
+    p, out = suite_run
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bag"]["missing"] == {}  # every step's state, forecast, command and metrics
+    bag = read_bag(out / "bag")
+    gap = tmp_path / "gap"
+    w = BagWriter(gap)
+    dropped = False
+    for m in bag.messages:  # the same run without the command for step 2
+        if m.topic == "/mfd/command" and json.loads(m.text)["valid_from_step"] == 2 and not dropped:
+            dropped = True
+            continue
+        if not w.has_topic(m.topic):
+            w.add_topic(m.topic, bag.qos[m.topic])
+        w.write(m.topic, m.timestamp_ns, m.cdr)
+    w.close()
+    c = subprocess.run([PY, "-m", "mfd_coordinator.replay", "coordinator", str(gap), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert c.returncode == 2 and c.stderr.strip() == "replay: bag incomplete: command: step 2 missing", c.stderr
+
+
 def test_replay_play_republishes_the_bag_to_another_process(suite_run):
     """`replay play` as its own process, at full speed: a subscriber here receives every recorded command."""
     from std_msgs.msg import String

@@ -59,6 +59,44 @@ class RecordedRun:
     invalid: list[tuple[str, str]] = field(default_factory=list)  # (topic, reason)
 
 
+def _ranges(steps: list[int]) -> str:
+    """[3, 4, 5, 9] -> '3-5, 9'."""
+    out, start = [], None
+    for i, k in enumerate(steps):
+        if start is None:
+            start = k
+        if i + 1 == len(steps) or steps[i + 1] != k + 1:
+            out.append(f"{start}" if start == k else f"{start}-{k}")
+            start = None
+    return ", ".join(out)
+
+
+def missing_steps(run: RecordedRun, steps: int | None = None) -> dict[str, list[int]]:
+    """What a complete recording of a run of `steps` steps lacks, per topic.
+
+    Complete: the state at the start of every step 0..steps (the last is the
+    final state) and a forecast published with each, a command for every step
+    0..steps-1 and the metrics of every step 0..steps-1. `steps` defaults to
+    the last recorded state's step.
+    """
+    if steps is None:
+        steps = max(run.states, default=-1)
+    starts = {f.start_step for f in run.forecasts}
+    want = {
+        "state": (range(steps + 1), run.states),
+        "forecast": (range(steps + 1), starts),
+        "command": (range(steps), run.commands),
+        "metrics": (range(steps), run.metrics),
+    }
+    return {name: [k for k in need if k not in have] for name, (need, have) in want.items()
+            if any(k not in have for k in need)}
+
+
+def gaps_text(missing: dict[str, list[int]]) -> str:
+    """One line naming what is missing, e.g. 'command: steps 6-13 missing; state: step 20 missing'."""
+    return "; ".join(f"{name}: step{'s' if len(ks) > 1 else ''} {_ranges(ks)} missing" for name, ks in missing.items())
+
+
 def decode_run(bag: Bag, dims: Dims) -> RecordedRun:
     run = RecordedRun()
     for m in bag.messages:

@@ -54,7 +54,7 @@ class CoordinatorNode(Node):
         def make() -> Coordinator:
             return Coordinator(net, p.strategy, p.horizon, p.control_period, solver)
 
-        self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC))
+        self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
         self.service = CommandService(
             net, make, lambda text: self._pub.publish(to_ros(text)), self._log, p.hold_steps, p.forecast_wait_s
         )

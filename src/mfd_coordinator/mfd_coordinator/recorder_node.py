@@ -5,7 +5,9 @@ written unchanged, stamped with their reception time.  A topic's connection
 is added on its first message, with the QoS its publishers offer at that
 moment (a publisher necessarily exists then), falling back to the suite's QoS.
 The bag is finalised in `close()`, which `run_node` calls however the process
-ends (end of run, Ctrl-C, SIGTERM).
+ends (end of run, Ctrl-C, SIGTERM); it then checks that every step from 0 to
+the last recorded state has its state, forecast, command and metrics, and
+if not, logs one line naming what is missing and exits with status 1.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from std_msgs.msg import String
 from mfd_msgs_py import TOPIC_QOS, qos_profile
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
 
-from .bag import BagWriter, qos_from_rclpy, qos_from_spec
+from .bag import BagWriter, qos_from_rclpy, qos_from_spec, read_bag
+from .bag_eval import decode_run, gaps_text, missing_steps
 
 PROG = "recorder"
 DESCRIPTION = "Records the suite's topics (std_msgs/String JSON) into a rosbag2 bag with MCAP storage."
@@ -35,6 +38,8 @@ class RecorderNode(Node):
     def __init__(self, context=None, **params):
         super().__init__("recorder", context=context, parameter_overrides=overrides(PARAMS, params))
         p = self.p = declare_params(self, PARAMS)
+        self.complete = True  # after close(): whether the bag holds every step it should
+        self.exit_code = 0
         path = p.bag_path or time.strftime("mfd_bag_%Y%m%d_%H%M%S")
         unknown = [t for t in p.topics if t not in TOPIC_QOS]
         if unknown:
@@ -49,7 +54,8 @@ class RecorderNode(Node):
             raise ValueError(f"parameter 'bag_path': cannot create {path!r}: {err.strerror or err}") from None
         for topic in p.topics:
             self.create_subscription(
-                String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info), qos_profile(topic), raw=True
+                String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info), qos_profile(topic, "recorder"),
+                raw=True,
             )
         self.get_logger().info(f"recording {', '.join(p.topics)} into {Path(path).resolve()}")
 
@@ -66,12 +72,27 @@ class RecorderNode(Node):
         if self.bag is not None:
             counts = dict(self.bag.counts)
             self.bag.close()
-            text = f"bag {self.bag.path} closed: {counts}"
-            if self.context.ok():
-                self.get_logger().info(text)
-            else:  # after SIGINT the context is gone, and with it the logger's /rosout publisher
-                print(f"[recorder] {text}", file=sys.stderr, flush=True)
+            self._say("info", f"bag {self.bag.path} closed: {counts}")
+            self.complete = self._check(self.bag.path)
+            self.exit_code = 0 if self.complete else 1
             self.bag = None
+
+    def _check(self, path) -> bool:
+        """Every step from 0 to the last recorded state has its state, forecast, command and metrics."""
+        try:
+            missing = missing_steps(decode_run(read_bag(path), None))
+        except Exception as err:  # noqa: BLE001 -- a check that fails must say so, not end the process
+            self._say("error", f"bag {path}: cannot be checked: {err}")
+            return False
+        if missing:
+            self._say("error", f"bag {path} incomplete: {gaps_text(missing)}")
+        return not missing
+
+    def _say(self, level: str, text: str) -> None:
+        if self.context.ok():
+            getattr(self.get_logger(), level)(text)
+        else:  # after SIGINT the context is gone, and with it the logger's /rosout publisher
+            print(f"[recorder] {text}", file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:

@@ -21,7 +21,7 @@ from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
 
 from .bag import read_bag
-from .bag_eval import decode_run, recorded_metrics, rerun_coordinator
+from .bag_eval import decode_run, gaps_text, missing_steps, recorded_metrics, rerun_coordinator
 from .solvers import ROUTES, SolverSettings
 
 PROG = "replay"
@@ -69,6 +69,9 @@ def metrics(args) -> int:
 
 def coordinator(args) -> int:
     net, run = _load(args)
+    missing = missing_steps(run)
+    if missing:  # re-running on a bag with gaps would compare a different run
+        raise ValueError(f"bag incomplete: {gaps_text(missing)}")
     solver = SolverSettings(route=args.solver_route, time_limit_s=args.time_limit)
     cmp = rerun_coordinator(net, run, args.strategy, args.horizon, args.control_period, solver, args.tol)
     result = cmp.as_dict()

@@ -27,7 +27,7 @@ from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
 
 from .bag import read_bag
-from .bag_eval import command_stats, decode_run, recorded_metrics
+from .bag_eval import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
 from .processes import Child, wait_any
 
 PROG = "mfd-suite"
@@ -146,6 +146,8 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         "mode": "lockstep",
         "min_state_subscribers": 2 if record else 1,
         "min_metrics_subscribers": 1 if record else 0,
+        "min_forecast_subscribers": 2 if record else 1,
+        "min_command_listeners": 1 if record else 0,
     }
     coord = {}
     for key, value, target in (
@@ -177,6 +179,8 @@ def summarise_run(out: Path, config: str | None, record: bool) -> dict:
         bag = read_bag(bag_path)
         run = decode_run(bag, dims_of(net))
         summary["bag"] = {"path": str(bag_path), "topics": bag.topic_counts(), "invalid": len(run.invalid)}
+        steps = summary["results"]["steps"] if summary["results"] else None
+        summary["bag"]["missing"] = missing_steps(run, steps)
         summary["commands"] = command_stats(run)
         try:
             summary["metrics_from_bag"] = recorded_metrics(net, run).as_dict()
@@ -280,6 +284,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print_summary(summary)
     if summary["results"] is None and not interrupted.is_set():
+        code = code or 1
+    missing = summary.get("bag", {}).get("missing")
+    if missing and not interrupted.is_set():  # a run that says it finished but whose bag lacks steps
+        print(f"{PROG}: bag incomplete: {gaps_text(missing)}", file=sys.stderr)
         code = code or 1
     return 130 if interrupted.is_set() else code
 

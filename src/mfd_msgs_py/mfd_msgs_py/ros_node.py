@@ -208,6 +208,7 @@ def run_node(
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+                code = code or getattr(node, "exit_code", 0)  # close() may find a fault (an incomplete bag)
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -2,9 +2,19 @@
 
 QoS is plain data here (`QosSpec`); `qos_profile` turns it into an rclpy
 `QoSProfile` and is the only place, with `to_ros` / `from_ros`, that imports
-ROS, so encoding and decoding work without a ROS installation.  Publisher and
-subscriber must both use `qos_profile(topic)`: a transient-local subscriber
-does not match a volatile publisher.
+ROS, so encoding and decoding work without a ROS installation.  Publishers use
+`qos_profile(topic, "publisher")`, subscribers `qos_profile(topic)` and
+recorders `qos_profile(topic, "recorder")`: the same reliability and
+durability (a transient-local subscriber does not match a volatile
+publisher), different history depths.
+
+Depths: with reliable keep-last QoS a sample is lost when a newer one pushes
+it out of a history before it was delivered and taken. A node acting on the
+latest message keeps little (`depth`), but publishers keep `PUBLISHER_DEPTH`
+samples, so that a slow subscriber (a recorder under load) is still sent
+every one, and a recorder keeps `RECORDER_DEPTH`, so that nothing it was sent
+is pushed out before it writes it.  The suite publishes a few messages per
+step, so both are minutes of a run.
 """
 
 from __future__ import annotations
@@ -54,6 +64,9 @@ valid_until_step), so only the latest one counts, and a simulator that
 (re)starts receives it at once.  A late delivery is harmless because the
 simulator checks the validity window against its own step."""
 
+PUBLISHER_DEPTH = 100
+RECORDER_DEPTH = 1000
+
 METRICS_QOS = QosSpec(depth=100)
 """Reliable and deep: loggers and bag recorders should see every step even when
 the simulator runs much faster than real time; volatile, since history is the
@@ -67,8 +80,12 @@ TOPIC_QOS = {
 }
 
 
-def qos_profile(topic_or_spec: str | QosSpec):
-    """rclpy QoSProfile of a topic name (one of TOPIC_QOS) or of a QosSpec."""
+def qos_profile(topic_or_spec: str | QosSpec, role: str = "subscriber"):
+    """rclpy QoSProfile of a topic name (one of TOPIC_QOS) or of a QosSpec.
+
+    `role`: "subscriber" (the topic's depth), "publisher" (at least
+    PUBLISHER_DEPTH) or "recorder" (at least RECORDER_DEPTH).
+    """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     if isinstance(topic_or_spec, QosSpec):
@@ -77,9 +94,12 @@ def qos_profile(topic_or_spec: str | QosSpec):
         qos = TOPIC_QOS[topic_or_spec]
     else:
         raise KeyError(f"no QoS defined for topic {topic_or_spec!r} (known: {sorted(TOPIC_QOS)})")
+    floors = {"subscriber": 1, "publisher": PUBLISHER_DEPTH, "recorder": RECORDER_DEPTH}
+    if role not in floors:
+        raise ValueError(f"role: {role!r} (one of {', '.join(floors)})")
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
-        depth=qos.depth,
+        depth=max(qos.depth, floors[role]),
         reliability={"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}[
             qos.reliability
         ],

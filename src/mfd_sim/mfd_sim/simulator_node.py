@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import String
 
@@ -53,6 +54,10 @@ PARAMS = (
           "recorder) match /mfd/state; 0: start at once", minimum=0),
     Param("min_metrics_subscribers", 0, "before step 0, wait until this many subscribers match /mfd/metrics",
           minimum=0),
+    Param("min_forecast_subscribers", 0, "before step 0, wait until this many subscribers (coordinator, "
+          "recorder) match /mfd/forecast", minimum=0),
+    Param("min_command_listeners", 0, "before step 0, wait until this many subscribers besides the simulator "
+          "(a recorder) listen on /mfd/command", minimum=0),
     Param("startup_timeout_s", 30.0, "longest wait for those subscribers; then start anyway, with a warning",
           minimum=0),
     Param("exit_on_done", True, "end the process when the run is over"),
@@ -61,6 +66,7 @@ PARAMS = (
 )
 
 POLL_S = 0.02  # lock-step poll period: the timeout and start-up checks only
+FINAL_ACK_S = 10.0  # at the end: longest wait for the subscribers to acknowledge the last messages
 
 
 class SimulatorNode(Node):
@@ -78,7 +84,8 @@ class SimulatorNode(Node):
         self._phase = "starting"  # -> "waiting" (for a step's command) -> "done"
         self._started_at = time.monotonic()
         self._deadline = 0.0
-        self._pub = {t: self.create_publisher(String, t, qos_profile(t)) for t in (STATE_TOPIC, FORECAST_TOPIC, METRICS_TOPIC)}
+        self._pub = {t: self.create_publisher(String, t, qos_profile(t, "publisher"))
+                     for t in (STATE_TOPIC, FORECAST_TOPIC, METRICS_TOPIC)}
         self.create_subscription(String, COMMAND_TOPIC, self._on_command, qos_profile(COMMAND_TOPIC))
         self._poll = self.create_timer(POLL_S, self._on_poll)
         self.get_logger().info(
@@ -88,9 +95,12 @@ class SimulatorNode(Node):
 
     # -- start-up -------------------------------------------------------------------
     def _ready(self) -> bool:
+        # a recorder must be matched on every topic before step 0, or the bag misses its first messages
         return (
             self._pub[STATE_TOPIC].get_subscription_count() >= self.p.min_state_subscribers
             and self._pub[METRICS_TOPIC].get_subscription_count() >= self.p.min_metrics_subscribers
+            and self._pub[FORECAST_TOPIC].get_subscription_count() >= self.p.min_forecast_subscribers
+            and self.count_subscribers(COMMAND_TOPIC) - 1 >= self.p.min_command_listeners
         )
 
     def _start(self) -> None:
@@ -174,6 +184,11 @@ class SimulatorNode(Node):
         self.destroy_timer(self._poll)
         s = self.session
         self._publish_inputs()  # the end state (and a forecast from it), for recorders
+        # the process may end right after this: first every matched subscriber must have it
+        for topic, pub in self._pub.items():
+            if not pub.wait_for_all_acked(Duration(seconds=FINAL_ACK_S)):
+                self.get_logger().warning(f"{topic}: not every subscriber acknowledged the last message "
+                                          f"within {FINAL_ACK_S:g} s")
         results = self.results()
         if self.p.results_path:
             path = Path(self.p.results_path)
