@@ -65,7 +65,8 @@ def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
         "simulator": ("mfd_sim", "simulator"),
     }
     assert nodes["coordinator"]["parameters"] == ["/p.yaml"]
-    assert nodes["simulator"]["parameters"] == ["/p.yaml", {"min_state_subscribers": 2, "min_metrics_subscribers": 1}]
+    assert nodes["simulator"]["parameters"] == ["/p.yaml", {"min_state_subscribers": 2, "min_forecast_subscribers": 2,
+                                                            "min_metrics_subscribers": 1, "min_command_listeners": 1}]
     assert nodes["recorder"]["parameters"] == ["/p.yaml", {"bag_path": "/bags/run1"}]
     (handler,) = [a for a in actions if type(a).__name__ == "RegisterEventHandler"]
     on_exit = handler.args[0].kwargs
@@ -79,7 +80,8 @@ def test_launch_without_recorder_or_params_file(monkeypatch, record):
     nodes = _nodes(actions)
     assert set(nodes) == {"coordinator", "simulator"}
     assert nodes["coordinator"]["parameters"] == []
-    assert nodes["simulator"]["parameters"] == [{"min_state_subscribers": 1, "min_metrics_subscribers": 0}]
+    assert nodes["simulator"]["parameters"] == [{"min_state_subscribers": 1, "min_forecast_subscribers": 1,
+                                                  "min_metrics_subscribers": 0, "min_command_listeners": 0}]
 
 
 def test_installed_as_data():

@@ -13,7 +13,9 @@ from mfd_coordinator.bag_eval import decode_run, recorded_metrics, rerun_coordin
 from mfd_coordinator.coordinator import Coordinator, run_closed_loop
 from mfd_coordinator.coordinator_node import CoordinatorNode
 from mfd_coordinator.recorder_node import RecorderNode
-from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, decode_command, qos_profile
+from mfd_msgs_py import (
+    COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, decode_command, qos_profile, start_gate,
+)
 from mfd_sim.messages import dims_of, state_from_msg
 from mfd_sim.network import load_network
 from mfd_sim.simulator_node import SimulatorNode
@@ -37,8 +39,7 @@ def _suite(ros, tmp_path, record=True, sim_params=None, coord_params=None):
     coord = ros.add(CoordinatorNode(context=ros.context, horizon=H, **(coord_params or {})))
     sim = ros.add(SimulatorNode(
         context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False, log_every=0,
-        min_state_subscribers=2 if record else 1, min_metrics_subscribers=1 if record else 0,
-        min_forecast_subscribers=2 if record else 1, min_command_listeners=1 if record else 0,
+        **start_gate(record),
         lockstep_timeout_s=30.0, **(sim_params or {})))
     return sim, coord, rec
 

@@ -14,6 +14,7 @@ from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from mfd_msgs_py import start_gate
 
 
 def _nodes(context):
@@ -22,8 +23,7 @@ def _nodes(context):
     bag_path = LaunchConfiguration("bag_path").perform(context)
     files = [params_file] if params_file else []
     # later entries win: the simulator must wait for the recorder too, or it misses step 0
-    sim_overrides = {"min_state_subscribers": 2 if record else 1, "min_metrics_subscribers": 1 if record else 0,
-                     "min_forecast_subscribers": 2 if record else 1, "min_command_listeners": 1 if record else 0}
+    sim_overrides = start_gate(record)
     simulator = Node(package="mfd_sim", executable="simulator", name="simulator",
                      parameters=files + [sim_overrides], output="screen")
     actions = [

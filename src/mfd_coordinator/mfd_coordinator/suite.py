@@ -23,6 +23,7 @@ from pathlib import Path
 
 import yaml
 
+from mfd_msgs_py import start_gate
 from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
 
@@ -144,10 +145,7 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         "results_path": str(out / "results.json"),
         "exit_on_done": True,
         "mode": "lockstep",
-        "min_state_subscribers": 2 if record else 1,
-        "min_metrics_subscribers": 1 if record else 0,
-        "min_forecast_subscribers": 2 if record else 1,
-        "min_command_listeners": 1 if record else 0,
+        **start_gate(record),
     }
     coord = {}
     for key, value, target in (

@@ -39,6 +39,7 @@ from .topics import (
     QosSpec,
     from_ros,
     qos_profile,
+    start_gate,
     to_ros,
 )
 

@@ -80,6 +80,18 @@ TOPIC_QOS = {
 }
 
 
+def start_gate(record: bool) -> dict:
+    """The simulator's start-up parameters for the suite: the coordinator, and the
+    recorder when recording, matched on every topic before step 0."""
+    r = 1 if record else 0
+    return {
+        "min_state_subscribers": 1 + r,  # coordinator (+ recorder)
+        "min_forecast_subscribers": 1 + r,
+        "min_metrics_subscribers": r,
+        "min_command_listeners": r,  # besides the simulator itself
+    }
+
+
 def qos_profile(topic_or_spec: str | QosSpec, role: str = "subscriber"):
     """rclpy QoSProfile of a topic name (one of TOPIC_QOS) or of a QosSpec.
 
