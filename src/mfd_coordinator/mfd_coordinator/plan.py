@@ -139,11 +139,41 @@ class PlannedCommands(Sequence):
             self._cache[j] = self._build(j, {k: v[j] for k, v in self._basis.items()})
         return self._cache[j]
 
+    def _within_sending_flows(self, f: dict, send: np.ndarray) -> dict:
+        """The step's flows with no layer sending more than its sending flow, the region's total kept.
+
+        After step 0 the LP bounds each layer only by its free-flow speed, so
+        in a region near critical density a plan may give one layer more than
+        its share of the region's outflow; the plant cannot (one speed per
+        region). The excess goes to the region's other moving layers (a
+        layer the plan holds entirely stays held), in proportion to what they
+        can still send, each keeping its planned split over boundaries,
+        charging and exit. At step 0 nothing changes: the LP bounds it by the
+        sending flows themselves.
+        """
+        lay = self._lay
+        out = f["transfer"] @ lay.edge_out.T + f["to_station"] @ lay.ev_to_layer.T + f["exit"] @ lay.exit_to_layer.T
+        sent = np.minimum(out, send)
+        moving = out > ZERO_FLOW
+        spare = np.where(moving, send - sent, 0.0)
+        deficit_r = (out - sent) @ lay.layer_region.T
+        spare_r = spare @ lay.layer_region.T
+        fill = np.minimum(1.0, _ratio(deficit_r, spare_r, 0.0)) @ lay.layer_region  # (M,) per layer
+        factor = _ratio(sent + spare * fill, out, 1.0)
+        if np.allclose(factor, 1.0, rtol=0.0, atol=1e-12):
+            return f
+        return {
+            **f,
+            "transfer": f["transfer"] * factor[lay.edge_layer_src],
+            "to_station": f["to_station"] * factor[lay.ev_layers],
+            "exit": f["exit"] * factor[lay.exit_layers],
+        }
+
     def _build(self, j: int, basis: dict) -> PlantCommand:
         net, lay = self.net, self._lay
         R, D, G, E, O = lay.R, lay.D, lay.G, lay.E, lay.O
-        f = {k: v[j] for k, v in self._flows.items()}
         send = sending_flow(net, basis["n"]).reshape(-1)  # (M,)
+        f = self._within_sending_flows({k: v[j] for k, v in self._flows.items()}, send)
         route = _ratio(f["transfer"], send[lay.edge_layer_src], 0.0)
         charge = np.zeros(R * D * G)
         charge[lay.ev_layers] = _ratio(f["to_station"], send[lay.ev_layers], 0.0)
