@@ -21,9 +21,11 @@ comes (``execution="measured"``: the plan's flows in vehicles, applied as
 * admission: planned admissions over the vehicles available at the origin
   (buffer + the step's demand), 1 where none are.
 
-Where the plan sends more than the basis can (a congested region after step 0,
-where the LP's per-layer bound is looser than one speed per region), the
-layer's shares are scaled down to sum to 1 (`clamped_command`).
+Where the plan sends more from a layer than the basis lets it (a congested
+region after step 0, where the LP's per-layer bound is looser than one speed
+per region), the excess goes to the region's other moving layers, keeping
+the planned regional outflow (`_within_sending_flows`); what still exceeds
+is scaled down (`clamped_command`).
 """
 
 from __future__ import annotations
