@@ -612,3 +612,31 @@ def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, s
     assert rep.objective == pytest.approx(res.objective, rel=1e-6, abs=1e-6)
     for c in plan_commands(net, cpb.layout, res.values, par, admit_all=strategy == "wdm"):
         validate_command(net, c)
+
+
+def test_a_later_step_gives_a_layers_excess_to_its_regions_other_layers():
+    # Line 1 - 2, destination 2, T_s = 36 s. At the predicted start of step 1,
+    # region 1 holds 30 group-0 vehicles and 70 EVs (rho 100: Q = 1800 - 18*70 =
+    # 540 veh/h -> 5.4 vehicles, S = 1.62 and 3.78). The plan sends 3.24 group-0
+    # vehicles (twice their share) and 1 EV over 1 -> 2. The plant can send only
+    # 1.62 of group 0; the other 1.62 go to the EVs, which can still send 2.78
+    # more: 2.62 EVs cross, the region's 4.24 planned vehicles are kept.
+    from mfd_coordinator.layout import build_layout
+    from mfd_coordinator.plan import PlannedCommands
+
+    net = network_from_dict(line_dict(2, groups=EV2, region={"chargers": 0.0}))
+    lay = build_layout(net)
+    e12 = int(np.nonzero((net.edges[:, 0] == 0) & (net.edges[:, 1] == 1))[0][0])
+    transfer = np.zeros((2, lay.E, lay.D, lay.G))
+    transfer[1, e12, 0] = [3.24, 1.0]
+    zeros = lambda *shape: np.zeros((2, *shape))  # noqa: E731
+    flows = {"transfer": transfer.reshape(2, -1), "to_station": zeros(len(lay.ev_layers)), "exit": zeros(lay.D),
+             "connect": zeros(len(lay.ev_layers)), "admit": zeros(lay.O * lay.D * lay.G)}
+    n = np.zeros((2, lay.R, lay.D, lay.G))
+    n[:, 0, 0] = [30.0, 70.0]
+    basis = {"n": n, "buffer": zeros(lay.O * lay.D * lay.G), "queue": zeros(len(lay.ev_layers)),
+             "demand": zeros(lay.O * lay.D * lay.G)}
+    cmd = PlannedCommands(net, lay, flows, basis, "predicted", admit_all=False).command(1)
+    send = sending_flow(net, n[1])
+    np.testing.assert_allclose(send[0, 0], [1.62, 3.78])
+    np.testing.assert_allclose(cmd.route[e12, 0] * send[0, 0], [1.62, 2.62], rtol=1e-12)
