@@ -273,3 +273,5 @@ def test_missing_steps_of_a_recording_are_named_in_one_line():
     run.commands.update({k: object() for k in range(6, 14)})
     run.forecasts += [type("F", (), {"start_step": k})() for k in range(6, 15)]
     assert missing_steps(run, 20) == {} and missing_steps(run) == {}
+    del run.commands[7]  # a step that ran on a held command (timer mode): only a lock-step run needs it
+    assert missing_steps(run, 20) == {"command": [7]} and missing_steps(run, 20, commands=False) == {}

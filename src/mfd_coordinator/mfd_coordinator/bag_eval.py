@@ -71,13 +71,15 @@ def _ranges(steps: list[int]) -> str:
     return ", ".join(out)
 
 
-def missing_steps(run: RecordedRun, steps: int | None = None) -> dict[str, list[int]]:
+def missing_steps(run: RecordedRun, steps: int | None = None, commands: bool = True) -> dict[str, list[int]]:
     """What a complete recording of a run of `steps` steps lacks, per topic.
 
     Complete: the state at the start of every step 0..steps (the last is the
-    final state) and a forecast published with each, a command for every step
-    0..steps-1 and the metrics of every step 0..steps-1. `steps` defaults to
-    the last recorded state's step.
+    final state) and a forecast published with each, the metrics of every
+    step 0..steps-1 and, with `commands`, a command for every step 0..steps-1
+    (a lock-step run in which every step got a fresh command; in timer mode,
+    or after a lock-step timeout, a step may run on a held command and none
+    was published for it). `steps` defaults to the last recorded state's step.
     """
     if steps is None:
         steps = max(run.states, default=-1)
@@ -85,7 +87,7 @@ def missing_steps(run: RecordedRun, steps: int | None = None) -> dict[str, list[
     want = {
         "state": (range(steps + 1), run.states),
         "forecast": (range(steps + 1), starts),
-        "command": (range(steps), run.commands),
+        "command": (range(steps) if commands else range(0), run.commands),
         "metrics": (range(steps), run.metrics),
     }
     return {name: [k for k in need if k not in have] for name, (need, have) in want.items()

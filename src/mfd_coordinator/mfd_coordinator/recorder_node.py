@@ -6,8 +6,8 @@ is added on its first message, with the QoS its publishers offer at that
 moment (a publisher necessarily exists then), falling back to the suite's QoS.
 The bag is finalised in `close()`, which `run_node` calls however the process
 ends (end of run, Ctrl-C, SIGTERM); it then checks that every step from 0 to
-the last recorded state has its state, forecast, command and metrics, and
-if not, logs one line naming what is missing and exits with status 1.
+the last recorded state has its state, forecast and metrics, and if not,
+logs one line naming what is missing and exits with status 1.
 """
 
 from __future__ import annotations
@@ -78,9 +78,13 @@ class RecorderNode(Node):
             self.bag = None
 
     def _check(self, path) -> bool:
-        """Every step from 0 to the last recorded state has its state, forecast, command and metrics."""
+        """Every step from 0 to the last recorded state has its state, forecast and metrics.
+
+        (Commands are not required here: in timer mode a step may run on a held
+        command; mfd-suite checks them where every step had a fresh one.)
+        """
         try:
-            missing = missing_steps(decode_run(read_bag(path), None))
+            missing = missing_steps(decode_run(read_bag(path), None), commands=False)
         except Exception as err:  # noqa: BLE001 -- a check that fails must say so, not end the process
             self._say("error", f"bag {path}: cannot be checked: {err}")
             return False

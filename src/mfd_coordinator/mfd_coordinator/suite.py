@@ -177,8 +177,11 @@ def summarise_run(out: Path, config: str | None, record: bool) -> dict:
         bag = read_bag(bag_path)
         run = decode_run(bag, dims_of(net))
         summary["bag"] = {"path": str(bag_path), "topics": bag.topic_counts(), "invalid": len(run.invalid)}
-        steps = summary["results"]["steps"] if summary["results"] else None
-        summary["bag"]["missing"] = missing_steps(run, steps)
+        res = summary["results"]
+        steps = res["steps"] if res else None
+        # a command for every step only where the simulator got a fresh one for every step
+        every_fresh = bool(res) and res["command_sources"] == {"fresh": steps}
+        summary["bag"]["missing"] = missing_steps(run, steps, commands=every_fresh or steps == 0)
         summary["commands"] = command_stats(run)
         try:
             summary["metrics_from_bag"] = recorded_metrics(net, run).as_dict()
