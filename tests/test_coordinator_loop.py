@@ -407,10 +407,9 @@ def test_runs_on_the_lp_model_follow_the_plans_own_prediction():
         assert res.metrics.conservation_max_rel_error <= 1e-9
         assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-9)
     assert model.metrics.avg_total_min == pytest.approx(plant.metrics.avg_total_min, rel=1e-3)
+    # the open-loop plan's own trajectory: one solve, then only the plan's states
     opened = run_open_loop_on_lp_model(net, sc, "proposed", horizon=30)
-    plan = opened.statuses[0]
-    assert plan.source == "solve" and opened.metrics.conservation_max_rel_error <= 1e-9
-    # the records are the plan's own states: vehicles in the network after each step
-    coord_plan_n = [r.in_network for r in opened.records]
+    assert [s.source for s in opened.statuses] == ["solve"] + ["plan"] * (len(opened.statuses) - 1)
+    assert opened.metrics.conservation_max_rel_error <= 1e-9
     assert opened.metrics.vehicles_exited == pytest.approx(opened.metrics.vehicles_requested, rel=1e-6)
-    assert len(coord_plan_n) <= 30
+    assert opened.metrics.steps <= 30  # the plan (hard fulfilment) empties the network within its horizon
