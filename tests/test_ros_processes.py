@@ -146,7 +146,8 @@ def test_ctrl_c_stops_the_suite_cleanly_and_keeps_the_bag(tmp_path):
     assert p.returncode == 130, stderr[-3000:]
     assert (out / "bag" / "metadata.yaml").exists()
     bag = read_bag(out / "bag")
-    assert bag.topic_counts()["/mfd/metrics"] >= 10
+    counts = bag.topic_counts()
+    assert counts.get("/mfd/metrics", 0) >= 10, (counts, stderr[-3000:])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["results"] is None  # the run did not end by itself
     assert "mfd-suite results" in stdout
