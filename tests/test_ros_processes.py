@@ -135,11 +135,14 @@ def test_ctrl_c_stops_the_suite_cleanly_and_keeps_the_bag(tmp_path):
                          stderr=subprocess.PIPE, text=True, env=ros_env(0))
     try:
         end = time.monotonic() + 60
+        seen = []
         for line in p.stderr:  # the simulator's progress lines come every 10 steps
+            seen.append(line)
             if "[simulator]" in line and "step 10:" in line or time.monotonic() > end:
                 break
         p.send_signal(signal.SIGINT)
         stdout, stderr = p.communicate(timeout=60)
+        stderr = "".join(seen) + stderr
     finally:
         if p.poll() is None:
             p.kill()
