@@ -106,13 +106,8 @@ def run_on_lp_model(
     solver: SolverSettings | None = None,
     max_steps: int | None = None,
     on_step=None,
-    execution: str = "predicted",
 ) -> ClosedLoopResult:
-    """Rolling horizon on the LP's own model: each step's state is the plan's prediction.
-
-    (`execution` is accepted for symmetry with `run_closed_loop`; on the LP's
-    model the measured state is the predicted one.)
-    """
+    """Rolling horizon on the LP's own model: each step's state is the plan's prediction."""
     coord = Coordinator(net, strategy, horizon, control_period, solver)
     limit = net.max_steps if max_steps is None else max_steps
     return control_loop(net, scenario, coord, limit, on_step, advance=_advance_on_model)

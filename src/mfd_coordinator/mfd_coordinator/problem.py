@@ -76,7 +76,7 @@ class ProblemSettings:
         horizon always pays; a further price per EV would reward the *number*
         of connections inside the horizon, that is short charges over long
         ones, and a long-charge EV then waits next to a free charger (measured:
-        with a weight of 1 or 5, for 23-42 steps; README, "The model as
+        up to 42 steps with a weight of 1, 23 with 5; README, "The model as
         implemented"). So the default is 0. Without the terminal cost: the
         horizon plus the longest charge, more than any connection can cost.
         """

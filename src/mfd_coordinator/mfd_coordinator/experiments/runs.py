@@ -128,9 +128,11 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     t0 = time.perf_counter()
     if spec.mode in ("mpc", "mpc-lp"):
         horizon = int(spec.horizon or 60)
-        run = run_closed_loop if spec.mode == "mpc" else run_on_lp_model
-        res = run(net, scenario, spec.strategy, horizon, spec.control_period, solver, max_steps=limit,
-                  on_step=on_step, execution=spec.execution)
+        args = (net, scenario, spec.strategy, horizon, spec.control_period, solver)
+        if spec.mode == "mpc":
+            res = run_closed_loop(*args, max_steps=limit, on_step=on_step, execution=spec.execution)
+        else:  # on the LP's own model the measured state is the predicted one: no execution choice
+            res = run_on_lp_model(*args, max_steps=limit, on_step=on_step)
     else:
         run_net = net
         if limit < net.max_steps:  # open loop runs to max_run_min: shorten the run instead
