@@ -30,19 +30,46 @@ def case():
 def test_a_stalled_warm_start_is_finished_by_the_interior_point_whose_basis_seeds_the_next(case):
     cpb, values = case
     reference = LPSolver(cpb, SolverSettings(route="highs-ipm"))
-    lp = LPSolver(cpb, SolverSettings(route="highs", warm_budget_s=1e-9))  # every warm attempt stalls
+    lp = LPSolver(cpb, SolverSettings(route="highs", warm_iteration_limit=0))  # every warm start stalls
     first = lp.solve(values[0])
-    assert first.ok and first.objective == pytest.approx(reference.solve(values[0]).objective, rel=1e-6)
+    # a cold start has no budget: nothing better to give way to
+    assert first.ok and first.method == "cold simplex" and first.status == "optimal"
+    stalled = lp.solve(values[1])
+    assert stalled.ok and stalled.method == "interior point after warm stall"
+    assert stalled.objective == pytest.approx(reference.solve(values[1]).objective, rel=1e-6)
     assert lp._highs is not None and lp._highs.getInfo().basis_validity == 1  # crossover's basis kept
     lp.settings = SolverSettings(route="highs")
-    for v in values[1:]:
+    for v in values[2:]:
         warm, cold = lp.solve(v), reference.solve(v)
-        assert warm.ok and cold.ok
+        assert warm.ok and cold.ok and warm.method == "warm simplex"
         assert warm.objective == pytest.approx(cold.objective, rel=1e-6, abs=1e-6)
         # no interior point in the warm re-solve: it ran the dual simplex from the kept basis
         assert lp._highs.getInfo().ipm_iteration_count == 0
         for name in ("n", "admit", "connect"):
             assert np.all(warm.values[name] >= -1e-6)
+
+
+def test_the_warm_budget_counts_iterations_not_seconds(case):
+    """The same sequence of solves takes the same way with any time limit the solves fit in."""
+    cpb, values = case
+    probe = LPSolver(cpb, SolverSettings(route="highs"))
+    iterations = [probe.solve(v).iterations for v in values]
+    limit = max(iterations[1:]) - 1  # the costliest warm start stalls, the others do not
+    ways = []
+    for time_limit in (30.0, 600.0):
+        lp = LPSolver(cpb, SolverSettings(route="highs", warm_iteration_limit=limit, time_limit_s=time_limit))
+        ways.append([lp.solve(v).method for v in values])
+    assert ways[0] == ways[1]
+    assert ways[0][0] == "cold simplex" and "interior point after warm stall" in ways[0]
+    assert [w for w, it in zip(ways[0][1:], iterations[1:]) if it <= limit] == ["warm simplex"] * sum(
+        it <= limit for it in iterations[1:]
+    )
+
+
+def test_a_negative_or_fractional_iteration_budget_is_refused():
+    for bad in (-1, 2.5):
+        with pytest.raises(ValueError, match="warm_iteration_limit"):
+            SolverSettings(warm_iteration_limit=bad)
 
 
 def test_warm_and_cold_routes_agree_over_consecutive_states(case):

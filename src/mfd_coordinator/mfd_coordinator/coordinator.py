@@ -40,6 +40,7 @@ class StepStatus:
     setup_time_s: float = 0.0
     iterations: int = 0
     objective: float = float("nan")
+    method: str = ""  # how the solver found it (`SolveResult.method`)
     # (R,) vehicles per region the plan in force predicts after this step; None without a plan
     predicted: np.ndarray | None = None
 
@@ -81,7 +82,8 @@ class Coordinator:
         """Solve from `state`; returns the new plan (None on failure) and the status."""
         values = lp_parameters(self.net, self.cpb.layout, state, forecast, self.horizon)
         res = self.lp.solve(values)
-        st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations, res.objective)
+        st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations, res.objective,
+                        res.method)
         if not res.ok:
             return None, st
         try:

@@ -8,8 +8,12 @@ values (about a millisecond) to get the conic data ``A x + s = b`` with
   become column bounds, the matrix is passed once and kept, and each re-solve
   only changes bounds, so dual simplex starts from the previous optimal basis
   (still dual feasible: the cost and the matrix never change);
-  when a warm start stalls (``warm_budget_s``), the interior point finishes
-  the solve with crossover, and its optimal basis seeds the next warm start;
+  when a warm start stalls (``warm_iteration_limit`` simplex iterations), the
+  interior point finishes the solve with crossover, and its optimal basis
+  seeds the next warm start.  The budget counts iterations, not seconds, so
+  which way a solve goes (and so the plan, where the LP has several optima)
+  is the same on an idle and on a loaded machine; ``time_limit_s`` is only
+  the real-time safety net, after which the caller falls back;
 * ``highs-ipm``: HiGHS interior point on the same model, cold every time;
 * ``clarabel``: Clarabel on the extracted data (``clarabel.DefaultSolver``),
   its linear solver chosen by Clarabel (``direct_solve_method = "auto"``);
@@ -32,6 +36,8 @@ import scipy.sparse as sp
 from .problem import CoordinatorProblem, LPParameters
 
 IPM = "ipx"  # HiGHS's interior point, named explicitly
+ITERATION_LIMIT = "warm start iteration limit"
+MAX_ITERATIONS = 2**31 - 1  # HiGHS's default: no limit
 ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "cvxpy-clarabel", "cvxpy-highs")
 
 
@@ -43,11 +49,13 @@ class SolverSettings:
     # first solve of the warm-started route: "ipm" (then crossover for a basis) or "simplex"
     first_solve: str = "simplex"
     # route "highs": a warm dual simplex that has not finished after this many
-    # seconds gives way to a cold interior-point solve (within time_limit_s).
-    # Warm re-solves mostly take well under a second but, in a congested
-    # network, a few stall for tens of seconds; the interior point's time hardly
-    # depends on the state.
-    warm_budget_s: float = 5.0
+    # iterations gives way to a cold interior-point solve (within time_limit_s).
+    # Warm re-solves mostly take a few hundred iterations but, in a congested
+    # network, a few stall for many thousands; the interior point's time hardly
+    # depends on the state.  Measured on the 16-region case at H = 20 (README,
+    # Performance): about 1 ms per warm iteration, and a cold interior point
+    # costs about as much as 5000 of them.
+    warm_iteration_limit: int = 5000
     threads: int = 1
 
     def __post_init__(self):
@@ -55,6 +63,10 @@ class SolverSettings:
             raise ValueError(f"route: unknown solver route {self.route!r} (one of {', '.join(ROUTES)})")
         if not self.time_limit_s > 0:
             raise ValueError(f"time_limit_s: must be positive, got {self.time_limit_s!r}")
+        if not isinstance(self.warm_iteration_limit, (int, np.integer)) or self.warm_iteration_limit < 0:
+            raise ValueError(
+                f"warm_iteration_limit: must be a whole number of iterations >= 0, got {self.warm_iteration_limit!r}"
+            )
 
 
 @dataclass
@@ -66,6 +78,9 @@ class SolveResult:
     setup_time_s: float = 0.0  # parameter application and data update
     iterations: int = 0
     values: dict = field(default_factory=dict)  # variable name -> array (H, ...)
+    # how the solution was found: "warm simplex", "cold simplex", "interior point",
+    # "interior point after warm stall" (route highs), or the route's solver
+    method: str = ""
 
 
 class LPSolver:
@@ -153,10 +168,9 @@ class LPSolver:
                 return self._solve_clarabel(data, t0, route.partition("-")[2] or "auto")
             if route == "highs-ipm":
                 return self._solve_highs(data, t0, warm=False, limit=self.settings.time_limit_s)
-            budget = min(self.settings.warm_budget_s, self.settings.time_limit_s)
-            res = self._solve_highs(data, t0, warm=True, limit=budget)
+            res = self._solve_highs(data, t0, warm=True, limit=self.settings.time_limit_s)
             left = self.settings.time_limit_s - res.solve_time_s
-            if res.ok or left <= 0:
+            if res.ok or left <= 0 or res.status != ITERATION_LIMIT:
                 return res
             # with crossover, the interior point's solution comes with an optimal
             # basis, which then seeds the next warm start
@@ -165,6 +179,7 @@ class LPSolver:
             cold.setup_time_s = res.setup_time_s  # t0 is before the warm attempt, which is solve time
             cold.iterations += res.iterations
             cold.status = cold.status if cold.ok else f"{res.status}, then interior point: {cold.status}"
+            cold.method = "interior point after warm stall"
             return cold
         except Exception as err:  # noqa: BLE001 -- any solver trouble becomes a status
             return SolveResult(status=f"error: {type(err).__name__}: {err}", ok=False,
@@ -175,6 +190,7 @@ class LPSolver:
 
         lb, ub, rl, ru = self._bounds(data["b"])
         h = self._highs if warm else None
+        has_basis = h is not None
         if h is None:
             h = highspy.Highs()
             h.setOptionValue("output_flag", False)
@@ -199,19 +215,22 @@ class LPSolver:
         else:
             h.changeColsBounds(self._n, np.arange(self._n, dtype=np.int32), lb, ub)
             h.changeRowsBounds(len(self._keep), np.arange(len(self._keep), dtype=np.int32), rl, ru)
-        if not warm:
+        if not warm or (not self._solved_once and self.settings.first_solve == "ipm"):
             # "ipx", not "ipm": with the optional highspy-extras installed, "ipm"
             # means HiPO, which measured 4x slower on this LP
             h.setOptionValue("solver", IPM)
             # "choose": no crossover when the interior point is accurate (the fast
             # case); crossover when IPX stops imprecise (seen on tiny, degenerate LPs)
-            h.setOptionValue("run_crossover", "on" if seed_warm else "choose")
-        elif not self._solved_once and self.settings.first_solve == "ipm":
-            h.setOptionValue("solver", IPM)
-            h.setOptionValue("run_crossover", "on")
+            # (and a basis for warm starts when asked for one)
+            h.setOptionValue("run_crossover", "on" if seed_warm or warm else "choose")
+            method = "interior point"
         else:
             h.setOptionValue("solver", "simplex")
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
+            method = "warm simplex" if has_basis else "cold simplex"
+        # HiGHS counts iterations per run. Only a start from a basis has a budget:
+        # a cold solve has nothing better to give way to.
+        h.setOptionValue("simplex_iteration_limit", int(self.settings.warm_iteration_limit if has_basis else MAX_ITERATIONS))
         # HiGHS measures time_limit against the instance's total run time, which
         # keeps growing across warm re-solves: give each solve its own budget.
         h.setOptionValue("time_limit", float(h.getRunTime() + limit))
@@ -221,17 +240,23 @@ class LPSolver:
         status = h.getModelStatus()
         info = h.getInfo()
         ok = status == highspy.HighsModelStatus.kOptimal
-        if not ok and warm and status != highspy.HighsModelStatus.kTimeLimit:
+        stopped = (highspy.HighsModelStatus.kTimeLimit, highspy.HighsModelStatus.kIterationLimit)
+        if not ok and warm and status not in stopped:
             # a failed warm start leaves an unknown basis: start cold next time
-            # (a time-out leaves a valid basis, a fine start for the next solve)
+            # (a stopped one leaves a valid basis, a fine start for the next solve)
             self._highs = None
+        if status == highspy.HighsModelStatus.kIterationLimit:
+            status_text = ITERATION_LIMIT
+        else:
+            status_text = "optimal" if ok else h.modelStatusToString(status).lower()
         res = SolveResult(
-            status="optimal" if ok else h.modelStatusToString(status).lower(),
+            status=status_text,
             ok=ok,
             objective=float(info.objective_function_value + data.get("offset", 0.0)) if ok else float("nan"),
             solve_time_s=t2 - t1,
             setup_time_s=t1 - t0,
             iterations=int(info.simplex_iteration_count + info.ipm_iteration_count),
+            method=method,
         )
         if ok:
             self._solved_once = True
@@ -264,6 +289,7 @@ class LPSolver:
             solve_time_s=t2 - t1,
             setup_time_s=t1 - t0,
             iterations=int(sol.iterations),
+            method=f"clarabel ({direct_solve_method})",
         )
         if ok:
             res.values = self._unpack(np.asarray(sol.x))
@@ -286,6 +312,7 @@ class LPSolver:
             solve_time_s=float(stats.solve_time or (t1 - t0)),
             setup_time_s=max(0.0, (t1 - t0) - float(stats.solve_time or 0.0)),
             iterations=int(stats.num_iters or 0),
+            method=route,
         )
         if ok:
             res.values = {

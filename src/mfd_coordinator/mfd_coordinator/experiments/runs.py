@@ -88,20 +88,24 @@ def _step_arrays(mode: str, statuses: list, steps: int, horizon: int) -> dict:
     times = np.zeros(steps)
     source = np.full(steps, "plan", dtype=object)
     status = np.full(steps, "", dtype=object)
+    method = np.full(steps, "", dtype=object)
     if mode.startswith("mpc"):
         for i, st in enumerate(statuses[:steps]):
             source[i] = st.source
             status[i] = st.solver_status
+            method[i] = st.method
             if st.source != "plan":
                 solved[i] = True
                 times[i] = st.solve_time_s + st.setup_time_s
     elif steps:
         st = statuses[0]  # the one solve, made before step 0
         solved[0], times[0], source[0], status[0] = True, st.solve_time_s + st.setup_time_s, st.source, st.solver_status
+        method[0] = st.method
         source[min(horizon, steps):] = "after-plan"  # past the planned horizon: the plant's default command
         if st.source == "default":  # the solve failed: the default command throughout
             source[1:] = "default"
-    return {"solved": solved, "solve_time_s": times, "source": source.astype(str), "solver_status": status.astype(str)}
+    return {"solved": solved, "solve_time_s": times, "source": source.astype(str), "solver_status": status.astype(str),
+            "solve_method": method.astype(str)}
 
 
 def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
