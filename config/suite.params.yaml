@@ -19,10 +19,10 @@ coordinator:
   ros__parameters:
     network_config: ""
     strategy: proposed
-    horizon: 60
+    horizon: 20
     control_period: 1
     solver_route: highs
-    time_limit_s: 60.0
+    time_limit_s: 30.0          # half of T_s: a command is always in time
     hold_steps: 5
     forecast_wait_s: 2.0
 

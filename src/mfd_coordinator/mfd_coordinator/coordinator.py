@@ -26,7 +26,7 @@ from mfd_sim.plant import Plant, PlantState, StepRecord
 from mfd_sim.runner import run_is_over
 
 from .plan import EXECUTIONS, Plan, planned_commands
-from .problem import ProblemSettings, build_problem
+from .problem import DEFAULT_HORIZON, ProblemSettings, build_problem
 from .solvers import LPSolver, SolverSettings
 from .state_io import lp_parameters
 
@@ -50,16 +50,26 @@ class Coordinator:
         self,
         net: Network,
         strategy: str = "proposed",
-        horizon: int = 60,
+        horizon: int = DEFAULT_HORIZON,
         control_period: int = 1,
         solver: SolverSettings | None = None,
         problem: ProblemSettings | None = None,
         execution: str = "predicted",
+        fine_steps: int | None = None,
+        coarse_step: int = 1,
     ):
+        """`fine_steps`, `coarse_step`: the LP's stages (`ProblemSettings`), when `problem` is not given."""
         if control_period < 1:
             raise ValueError(f"control_period: must be a positive whole number of steps, got {control_period!r}")
         self.net = net
-        self.settings = problem or ProblemSettings(horizon=horizon, strategy=strategy)
+        self.settings = problem or ProblemSettings(
+            horizon=horizon, strategy=strategy, fine_steps=fine_steps, coarse_step=coarse_step
+        )
+        if control_period > self.settings.plan_steps:
+            raise ValueError(
+                f"control_period: {control_period} steps, more than the plan's {self.settings.plan_steps} one-step "
+                "stages (fine_steps): a held plan can only execute one-step stages"
+            )
         self.control_period = control_period
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
@@ -86,16 +96,19 @@ class Coordinator:
                         res.method)
         if not res.ok:
             return None, st
+        # a plan has commands for its one-step stages; the longer ones only look ahead
+        fine = self.settings.plan_steps
+        flows = {name: a[:fine] for name, a in res.values.items()}
         try:
             cmds = planned_commands(
-                self.net, self.cpb.layout, res.values, values,
+                self.net, self.cpb.layout, flows, values,
                 admit_all=self.settings.strategy == "wdm", execution=self.execution,
             )
         except ValueError as err:  # a plan that cannot be turned into a valid command is a failure
             st.solver_status = f"bad plan: {err}"
             return None, st
-        predicted = res.values["n"] @ self.cpb.layout.layer_region.T
-        return Plan(state.step, cmds, res.objective, res.status, predicted, res.values), st
+        predicted = flows["n"] @ self.cpb.layout.layer_region.T
+        return Plan(state.step, cmds, res.objective, res.status, predicted, flows), st
 
     def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
         due = (
@@ -155,20 +168,23 @@ def run_closed_loop(
     net: Network,
     scenario: Scenario,
     strategy: str = "proposed",
-    horizon: int = 60,
+    horizon: int = DEFAULT_HORIZON,
     control_period: int = 1,
     solver: SolverSettings | None = None,
     max_steps: int | None = None,
     on_step=None,
     coordinator: Coordinator | None = None,
     execution: str = "predicted",
+    fine_steps: int | None = None,
+    coarse_step: int = 1,
 ) -> ClosedLoopResult:
     """Rolling horizon on the plant: measure, solve every `control_period` steps, apply.
 
     `execution`: the basis of a held plan's shares (`plan.py`), its predicted
-    states or the measured ones.
+    states or the measured ones. `fine_steps`, `coarse_step`: the LP's stages.
     """
-    coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver, execution=execution)
+    coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver, execution=execution,
+                                       fine_steps=fine_steps, coarse_step=coarse_step)
     return control_loop(net, scenario, coord, net.max_steps if max_steps is None else max_steps, on_step)
 
 

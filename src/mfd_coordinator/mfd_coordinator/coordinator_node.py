@@ -20,6 +20,7 @@ from mfd_sim.network import load_network
 
 from .command_service import CommandService
 from .coordinator import Coordinator
+from .problem import DEFAULT_HORIZON
 from .solvers import ROUTES, SolverSettings
 
 PROG = "coordinator"
@@ -31,7 +32,7 @@ STRATEGIES = ("proposed", "wdm", "nc", "sp")
 PARAMS = (
     Param("network_config", "", "network YAML file (the simulator's); empty: the packaged Manhattan grid"),
     Param("strategy", "proposed", "control strategy (MODEL.md section 5)", STRATEGIES),
-    Param("horizon", 60, "prediction horizon H in steps", minimum=1),
+    Param("horizon", DEFAULT_HORIZON, "prediction horizon H in steps", minimum=1),
     Param("control_period", 1, "re-solve every this many steps, executing the plan in between", minimum=1),
     Param("solver_route", "highs", "LP solver route", ROUTES),
     Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept", minimum=0, above=True),

@@ -26,7 +26,7 @@ from mfd_sim.plant import Plant, PlantState, StepRecord
 
 from .coordinator import ClosedLoopResult, Coordinator, control_loop
 from .plan import Plan
-from .problem import ProblemSettings
+from .problem import DEFAULT_HORIZON, ProblemSettings
 from .solvers import SolverSettings
 
 
@@ -101,14 +101,16 @@ def run_on_lp_model(
     net: Network,
     scenario: Scenario,
     strategy: str = "proposed",
-    horizon: int = 60,
+    horizon: int = DEFAULT_HORIZON,
     control_period: int = 1,
     solver: SolverSettings | None = None,
     max_steps: int | None = None,
     on_step=None,
+    fine_steps: int | None = None,
+    coarse_step: int = 1,
 ) -> ClosedLoopResult:
     """Rolling horizon on the LP's own model: each step's state is the plan's prediction."""
-    coord = Coordinator(net, strategy, horizon, control_period, solver)
+    coord = Coordinator(net, strategy, horizon, control_period, solver, fine_steps=fine_steps, coarse_step=coarse_step)
     limit = net.max_steps if max_steps is None else max_steps
     return control_loop(net, scenario, coord, limit, on_step, advance=_advance_on_model)
 

@@ -1,8 +1,16 @@
 """The coordinator's linear program (MODEL.md section 4), built once in cvxpy.
 
 Units are vehicles and steps (not veh/h): every flow variable is the number of
-vehicles moved during one step, every state the number present after it, and
-the objective is in vehicle-steps.  That keeps all coefficients near 1 (v_f*T_s/L,
+vehicles moved during one stage, every state the number present after it, and
+the objective is in vehicle-steps.
+
+The horizon of H steps is divided into stages (`ProblemSettings.stages`):
+one step each at first, then, optionally, longer ones, as is common in MPC.
+A stage of Delta steps moves Delta times a step's flow bounds (capacities,
+the MFD), at the state of its start; its demand and known releases are those
+of its steps; an EV connected in a stage is released in the stage holding
+the step tau_l steps after that stage's start; and its state counts Delta
+times in the objective. With one-step stages this is MODEL.md's LP exactly.  That keeps all coefficients near 1 (v_f*T_s/L,
 w*T_s/L, B*T_s), which conditions the problem well.
 
 The data that change from one solve to the next (initial state, demand
@@ -31,12 +39,31 @@ from mfd_sim.network import Network
 from .layout import Layout, build_layout
 
 STRATEGIES = ("proposed", "wdm", "nc", "sp")
+# The rolling horizon every entry point defaults to (mfd-experiment, the
+# coordinator node, mfd-suite, make run), measured in the README (Performance).
+DEFAULT_HORIZON = 20
+
+
+def stage_lengths(horizon: int, fine_steps: int | None, coarse_step: int) -> tuple[int, ...]:
+    """`fine_steps` stages of one step, then stages of `coarse_step` steps up to `horizon`.
+
+    The last stage is shortened to end at the horizon. ``fine_steps=None`` (or
+    >= horizon): every stage one step, the uniform grid.
+    """
+    if fine_steps is None or fine_steps >= horizon or coarse_step == 1:
+        return (1,) * horizon
+    rest = horizon - fine_steps
+    return (1,) * fine_steps + (coarse_step,) * (rest // coarse_step) + ((rest % coarse_step,) if rest % coarse_step else ())
 
 
 @dataclass(frozen=True)
 class ProblemSettings:
-    horizon: int = 60
+    horizon: int = DEFAULT_HORIZON  # steps the prediction covers
     strategy: str = "proposed"
+    # stages: the first `fine_steps` one step long (None: all of them), the rest
+    # `coarse_step` steps long (`stage_lengths`)
+    fine_steps: int | None = None
+    coarse_step: int = 1
     # "penalty": rolling horizon, unfulfilled charging at the horizon's end costs
     # `unfulfilled_weight` vehicle-steps each; "hard": S^d(T) - S^c(T) = 0 (open loop).
     fulfilment: str = "penalty"
@@ -67,6 +94,21 @@ class ProblemSettings:
             raise ValueError(f"horizon: must be a positive whole number of steps, got {self.horizon!r}")
         if self.fulfilment not in ("penalty", "hard"):
             raise ValueError(f"fulfilment: 'penalty' or 'hard', got {self.fulfilment!r}")
+        if self.fine_steps is not None and (not isinstance(self.fine_steps, (int, np.integer)) or self.fine_steps < 1):
+            raise ValueError(f"fine_steps: must be a positive whole number of steps or None, got {self.fine_steps!r}")
+        if not isinstance(self.coarse_step, (int, np.integer)) or self.coarse_step < 1:
+            raise ValueError(f"coarse_step: must be a positive whole number of steps, got {self.coarse_step!r}")
+
+    @property
+    def stages(self) -> tuple[int, ...]:
+        """Length in steps of each stage of the LP (they sum to `horizon`)."""
+        return stage_lengths(self.horizon, self.fine_steps, self.coarse_step)
+
+    @property
+    def plan_steps(self) -> int:
+        """The leading one-step stages: the steps a plan has commands for."""
+        st = self.stages
+        return next((i for i, d in enumerate(st) if d != 1), len(st))
 
     def weight(self, net: Network) -> float:
         """Cost of an EV unfulfilled at the horizon's end, on top of the terminal cost.
@@ -119,6 +161,8 @@ class CoordinatorProblem:
             value = getattr(values, name)
             if name == "send0" and value is None:
                 value = self.no_send_bound
+            if name in ("demand", "release"):  # per step -> per stage
+                value = stage_sums(self.settings.stages) @ np.asarray(value, dtype=float)
             p.value = np.asarray(value, dtype=float).reshape(p.shape)
 
     @property
@@ -126,6 +170,34 @@ class CoordinatorProblem:
         """(M,) a sending bound that never binds: the region's vehicles at jam density."""
         net, lay = self.net, self.layout
         return np.repeat(net.rho_j * net.length_km, lay.D * lay.G)
+
+
+def stage_starts(stages) -> np.ndarray:
+    """(K,) the step at which each stage starts."""
+    return np.concatenate([[0], np.cumsum(stages)[:-1]]).astype(int)
+
+
+def stage_sums(stages) -> sp.csr_matrix:
+    """(K, H) sums per-step rows into per-stage rows."""
+    H, K = int(sum(stages)), len(stages)
+    return sp.csr_matrix((np.ones(H), (np.repeat(np.arange(K), stages), np.arange(H))), shape=(K, H))
+
+
+def _release_matrix(stages, taus: np.ndarray) -> sp.csr_matrix:
+    """(K*V, K*V): row (k, v) sums the connections (k', v) that are released in stage k.
+
+    A connection in stage k' is released tau_v steps after the stage's start, in
+    the stage holding that step (none if it is past the horizon). On one-step
+    stages: row (k, v) picks (k - tau_v, v).
+    """
+    K, V = len(stages), len(taus)
+    start = stage_starts(stages)
+    stage_of_step = np.repeat(np.arange(K), stages)
+    due_step = start[:, None] + taus[None, :]  # (K, V)
+    ok = due_step < len(stage_of_step)
+    src = np.arange(K)[:, None] * V + np.arange(V)[None, :]
+    dst = np.where(ok, stage_of_step[np.minimum(due_step, len(stage_of_step) - 1)], 0) * V + np.arange(V)[None, :]
+    return sp.csr_matrix((np.ones(int(ok.sum())), (dst[ok], src[ok])), shape=(K * V, K * V))
 
 
 def _shift_matrix(H: int, taus: np.ndarray) -> sp.csr_matrix:
@@ -140,8 +212,8 @@ def _shift_matrix(H: int, taus: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(H * V, H * V))
 
 
-def charging_tail(H: int, taus: np.ndarray) -> np.ndarray:
-    """(H, V) steps an EV connected at step k spends on its charger after the horizon.
+def charging_tail(H: int, taus: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    """(K, V) steps an EV connected in stage k (at step `start[k]`) spends on its charger after step H.
 
     Within the horizon, a step in a queue and a step on a charger cost the same,
     so without this term the LP is indifferent to *when* it connects an EV whose
@@ -149,7 +221,7 @@ def charging_tail(H: int, taus: np.ndarray) -> np.ndarray:
     left queued forever). Counting the known charging time past step H makes
     connecting earlier strictly better, as it is in the infinite-horizon cost.
     """
-    k = np.arange(H)[:, None]
+    k = np.arange(H)[:, None] if start is None else np.asarray(start).reshape(-1, 1)
     return np.maximum(0, k + taus[None, :] - H).astype(float)
 
 
@@ -191,7 +263,9 @@ def restricted_columns(net: Network, lay: Layout, strategy: str) -> tuple[np.nda
 
 def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem:
     lay = build_layout(net)
-    H = settings.horizon
+    stages = np.asarray(settings.stages)
+    H = len(stages)  # stages (one step each on the uniform grid)
+    dt = stages.astype(float)[:, None]  # (H, 1) steps per stage
     R, D, G, O, M = lay.R, lay.D, lay.G, lay.O, lay.M
     V = len(lay.ev_layers)
     EDG = lay.E * D * G
@@ -237,7 +311,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     adm, x, ex, ch, conn, held = (v[k] for k in ("admit", "transfer", "exit", "to_station", "connect", "held"))
 
     def at_start(state, init):
-        """State at the start of steps 0..H-1: the initial value, then steps 1..H-1."""
+        """State at the start of stages 0..H-1: the initial value, then stages 0..H-2's."""
         if H == 1:
             return cp.reshape(init, (1, init.shape[0]), order="C")
         return cp.vstack([cp.reshape(init, (1, init.shape[0]), order="C"), state[:-1]])
@@ -246,9 +320,9 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     buf_at = at_start(buf, p["buffer0"])
     que_at = at_start(que, p["queue0"])
     chg_at = at_start(chg, p["chargers0"])
-    shift = _shift_matrix(H, taus)
+    shift = _release_matrix(stages, taus)
     due = p["release"] + cp.reshape(shift @ cp.vec(conn, order="C"), (H, V), order="C")
-    # held at step k are due again at step k+1 (the plant puts them in release slot 0,
+    # held at stage k are due again at stage k+1 (the plant puts them in release slot 0,
     # so the measured state already contains the ones held before step 0)
     held_before = cp.reshape(_shift_matrix(H, np.ones(V, dtype=int)) @ cp.vec(held, order="C"), (H, V), order="C")
     released = due + held_before - held
@@ -264,20 +338,21 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
 
     cons = [
         # q_rd^l <= v_f rho_rd^l (the free-flow bound per layer; summed it gives q_hat <= v_f rho_hat)
-        out <= cp.multiply(n_at, vf_ts_l[None, :]),
+        out <= cp.multiply(n_at, dt * vf_ts_l[None, :]),
         # what the plant can really send in step 0: each layer's proportional share of
         # its region's MFD outflow at the measured state (one speed per region); past
         # critical density the bounds above would let one layer take more than that
         out[0] <= p["send0"],
         # congested branch of the MFD: q_hat <= q_c - w (rho_hat - rho_c)
-        out @ T(lay.layer_region) <= (net.q_c + net.w_back * net.rho_c)[None, :] * ts - cp.multiply(n_hat, w_ts_l[None, :]),
+        out @ T(lay.layer_region)
+        <= dt * (net.q_c + net.w_back * net.rho_c)[None, :] * ts - cp.multiply(n_hat, dt * w_ts_l[None, :]),
         # boundary capacity into the receiving region (two linear upper bounds)
-        x @ T(lay.edge_total) <= np.broadcast_to(b_ts[dst], (H, len(dst))),
-        x @ T(lay.edge_total) <= fall[dst][None, :] - cp.multiply(n_hat[:, dst], (fall / jam)[dst][None, :]),
+        x @ T(lay.edge_total) <= dt * b_ts[dst][None, :],
+        x @ T(lay.edge_total) <= dt * fall[dst][None, :] - cp.multiply(n_hat[:, dst], dt * (fall / jam)[dst][None, :]),
         # entry capacity of an origin (same law)
-        adm @ T(lay.buffer_origin) <= np.broadcast_to(b_ts[net.origins], (H, O)),
+        adm @ T(lay.buffer_origin) <= dt * b_ts[net.origins][None, :],
         adm @ T(lay.buffer_origin)
-        <= fall[net.origins][None, :] - cp.multiply(n_hat[:, net.origins], (fall / jam)[net.origins][None, :]),
+        <= dt * fall[net.origins][None, :] - cp.multiply(n_hat[:, net.origins], dt * (fall / jam)[net.origins][None, :]),
         # pre-entry buffers
         buf == buf_at + p["demand"] - adm,
         # regional vehicle balance (eq. density_dyna, in vehicles)
@@ -303,13 +378,16 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     if no_charge.size:
         cons.append(ch[:, no_charge] == 0)
 
-    in_system = cp.sum(n) + cp.sum(buf) + cp.sum(que) + cp.sum(chg)
+    # each stage's state counts once per step of the stage
+    w = stages.astype(float)
+    in_system = w @ (cp.sum(n, axis=1) + cp.sum(buf, axis=1) + cp.sum(que, axis=1) + cp.sum(chg, axis=1))
     ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
     unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
-    tail = charging_tail(H, taus)
+    start = stage_starts(stages)[:, None]
+    tail = charging_tail(settings.horizon, taus, start)
     if settings.terminal_cost:
         term = terminal_costs(net, lay)
-        late = np.arange(H)[:, None] + taus[None, :] >= H  # released at step H or later
+        late = start + taus[None, :] >= settings.horizon  # released at step H or later
         tail = tail + late * term["released_late"][None, :]
         in_system = in_system + term["n"] @ n[H - 1] + term["buffer"] @ buf[H - 1] + term["queue"] @ que[H - 1]
     objective = (
@@ -319,7 +397,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         + settings.held_release_weight * cp.sum(held)
     )
     if settings.strategy == "wdm":
-        objective = objective + settings.wdm_buffer_weight * cp.sum(buf)
+        objective = objective + settings.wdm_buffer_weight * (w @ cp.sum(buf, axis=1))
     if settings.fulfilment == "hard":
         cons.append(unfulfilled == 0)
     else:

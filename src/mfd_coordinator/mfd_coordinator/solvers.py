@@ -44,7 +44,9 @@ ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "
 @dataclass(frozen=True)
 class SolverSettings:
     route: str = "highs"
-    time_limit_s: float = 60.0
+    # the real-time safety net: half the sampling interval of the default case
+    # (the coordinator node's default too), so a command is always in time
+    time_limit_s: float = 30.0
     tolerance: float = 1e-7
     # first solve of the warm-started route: "ipm" (then crossover for a basis) or "simplex"
     first_solve: str = "simplex"

@@ -24,7 +24,7 @@ from pathlib import Path
 from mfd_sim.network import ConfigError, load_network, packaged_config
 
 from ..plan import EXECUTIONS
-from ..problem import STRATEGIES
+from ..problem import DEFAULT_HORIZON, STRATEGIES
 from ..solvers import ROUTES
 from . import figures as figs
 from .outputs import (
@@ -47,7 +47,6 @@ from .outputs import (
 )
 from .runs import MODES, RunSpec, run_all, seed_everything
 
-DEFAULT_HORIZON = 60
 DEFAULT_CONTROL_PERIOD = 1
 
 
@@ -107,6 +106,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--control-period", type=_positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
                     help="mpc: re-solve every M steps, executing the plan in between "
                     f"(default: {DEFAULT_CONTROL_PERIOD})")
+    ap.add_argument("--fine-steps", type=_positive_int, metavar="F",
+                    help="mpc: the LP's first F stages are one step long, the rest --coarse-step steps "
+                    "(default: every stage one step)")
+    ap.add_argument("--coarse-step", type=_positive_int, metavar="S", default=1,
+                    help="mpc with --fine-steps: length in steps of the later stages (default: 1)")
     ap.add_argument("--execution", choices=EXECUTIONS, default="predicted",
                     help="mpc with M > 1: a held plan's later steps as shares of the sending flow at the state the "
                     "plan predicted (predicted, default) or at the measured state (measured: the planned vehicles, "
@@ -136,6 +140,12 @@ def _resolve(args) -> tuple:
     bad = [s for s in args.strategies if s not in STRATEGIES]
     if bad:
         raise UsageError(f"--strategies: unknown {', '.join(bad)} (one of {', '.join(STRATEGIES)})")
+    if args.fine_steps is not None and not args.mode.startswith("mpc"):
+        raise UsageError("--fine-steps: only for the rolling horizon (--mode mpc or mpc-lp): an open-loop plan "
+                         "executes every stage")
+    if args.fine_steps is not None and args.coarse_step > 1 and args.control_period > args.fine_steps:
+        raise UsageError(f"--control-period: {args.control_period} steps, more than --fine-steps {args.fine_steps}: "
+                         "a held plan executes only one-step stages")
     return config_path, net, scenarios
 
 
@@ -150,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps, args.seed,
-                args.execution)
+                args.execution, args.fine_steps, args.coarse_step)
         for sc in scenarios
         for st in args.strategies
     ]
@@ -172,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
             "horizon": horizon,
             "control_period": args.control_period,
             "execution": args.execution,
+            "fine_steps": args.fine_steps,
+            "coarse_step": args.coarse_step,
             "solver": args.solver,
             "time_limit_s": args.time_limit,
             "jobs": jobs,

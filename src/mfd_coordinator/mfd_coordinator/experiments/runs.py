@@ -26,6 +26,7 @@ from mfd_sim.network import Network
 
 from ..coordinator import run_closed_loop, run_open_loop, tracking_errors
 from ..lp_model import run_on_lp_model, run_open_loop_on_lp_model
+from ..problem import DEFAULT_HORIZON
 from ..solvers import SolverSettings
 from .outputs import FAILED_SOURCES, run_key, tracking_columns
 
@@ -38,13 +39,15 @@ class RunSpec:
     scenario: str
     strategy: str
     mode: str = "mpc"
-    horizon: int | None = 60  # None in open loop: the whole run
+    horizon: int | None = DEFAULT_HORIZON  # None in open loop: the whole run
     control_period: int = 1
     solver: str = "highs"
     time_limit_s: float | None = None  # per solve; None: the solver's default
     max_steps: int | None = None  # cap on plant steps (None: the config's max_run_min)
     seed: int = 0
     execution: str = "predicted"  # mpc: the basis of a held plan's shares (plan.py)
+    fine_steps: int | None = None  # mpc: the LP's stages (ProblemSettings); None: one step each
+    coarse_step: int = 1
 
     @property
     def key(self) -> str:
@@ -131,12 +134,13 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
 
     t0 = time.perf_counter()
     if spec.mode in ("mpc", "mpc-lp"):
-        horizon = int(spec.horizon or 60)
+        horizon = int(spec.horizon or DEFAULT_HORIZON)
         args = (net, scenario, spec.strategy, horizon, spec.control_period, solver)
+        stages = {"fine_steps": spec.fine_steps, "coarse_step": spec.coarse_step}
         if spec.mode == "mpc":
-            res = run_closed_loop(*args, max_steps=limit, on_step=on_step, execution=spec.execution)
+            res = run_closed_loop(*args, max_steps=limit, on_step=on_step, execution=spec.execution, **stages)
         else:  # on the LP's own model the measured state is the predicted one: no execution choice
-            res = run_on_lp_model(*args, max_steps=limit, on_step=on_step)
+            res = run_on_lp_model(*args, max_steps=limit, on_step=on_step, **stages)
     else:
         run_net = net
         if limit < net.max_steps:  # open loop runs to max_run_min: shorten the run instead
