@@ -8,12 +8,15 @@ from mfd_coordinator.bench import _summary, main, run_case
 def test_bench_routes_agree_and_csv_has_every_case(tmp_path, capsys):
     assert main(["--out", str(tmp_path), "--horizon", "4", "--routes", "highs,highs-ipm,clarabel",
                  "--reps", "3", "--scaling", "3x3:3", "--no-naive",
-                 "--closed-loop", "4:2:7", "--closed-loop-routes", "highs"]) == 0
+                 "--closed-loop", "4:2:7,manhattan16:3:1:2", "--closed-loop-routes", "highs"]) == 0
     rows = list(csv.DictReader(open(tmp_path / "bench.csv")))
     assert [(r["case"], r["grid"], r["horizon"], r["route"]) for r in rows] == [
         ("route", "4x4", "4", "highs"), ("route", "4x4", "4", "highs-ipm"), ("route", "4x4", "4", "clarabel"),
         ("scaling", "3x3", "3", "highs-ipm"), ("closed loop M=2, 7 steps", "4x4", "4", "highs"),
+        ("closed loop M=1, 2 steps, manhattan16", "4x4", "3", "highs"),  # a named network file
     ]
+    named = rows.pop()
+    assert named["status"] == "optimal" and int(named["steps"]) == 2 and int(named["re_solves"]) == 1
     for r in rows:
         assert r["status"] == "optimal", r
         assert int(r["re_solves"]) == 3  # closed loop: solves at steps 0, 2, 4, 6

@@ -89,19 +89,19 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
         q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
 
 
-def _closed_loop_case(q, horizon, period, steps, route, time_limit):
+def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None):
     """Child process: the coordinator on the plant, as in the main job, timing every solve."""
     try:
         from mfd_sim.metrics import summarise
         from mfd_sim.model import demand_series
-        from mfd_sim.network import load_network
+        from mfd_sim.network import load_network, packaged_config
         from mfd_sim.plant import Plant
         from mfd_sim.runner import run_is_over
 
         from .coordinator import Coordinator, tracking_errors
         from .solvers import SolverSettings
 
-        net = load_network()
+        net = load_network(packaged_config(config) if config else None)
         sc = net.scenario("heavy")
         t = time.perf_counter()
         coord = Coordinator(net, "proposed", horizon, period, SolverSettings(route=route, time_limit_s=time_limit))
@@ -135,9 +135,9 @@ def run_case(grid, horizon, route, reps=3, naive=False, time_limit=120.0, wall_l
     return _run_child(_case, (grid, horizon, route, reps, naive, time_limit, first_step), wall_limit)
 
 
-def run_closed_loop_case(horizon, period, steps, route, time_limit=120.0, wall_limit=900.0):
+def run_closed_loop_case(horizon, period, steps, route, time_limit=120.0, wall_limit=900.0, config=None):
     """The default case in closed loop (heavy, proposed) for `steps` steps, one row per solve."""
-    return _run_child(_closed_loop_case, (horizon, period, steps, route, time_limit), wall_limit)
+    return _run_child(_closed_loop_case, (horizon, period, steps, route, time_limit, config), wall_limit)
 
 
 def _run_child(target, args, wall_limit):
@@ -260,9 +260,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="grid:horizon cases for the scaling table (route highs-ipm); '' for none")
     ap.add_argument("--scaling-route", default="highs-ipm")
     ap.add_argument("--no-naive", action="store_true", help="skip the rebuild-every-step route")
-    ap.add_argument("--closed-loop", default="20:2:90,60:1:8",
-                    help="H:M:steps cases of the default case in closed loop (heavy, proposed, from an empty "
-                         "network), each with --closed-loop-routes; '' for none")
+    ap.add_argument("--closed-loop", default="30:1:167,60:1:8,grid12x12:20:1:15",
+                    help="[NETWORK:]H:M:steps cases in closed loop (heavy, proposed, from an empty network; "
+                         "NETWORK a packaged network file without .yaml, default manhattan16), each with "
+                         "--closed-loop-routes; '' for none")
     ap.add_argument("--closed-loop-routes", default="highs,highs-ipm")
     args = ap.parse_args(argv)
 
@@ -275,15 +276,19 @@ def main(argv: list[str] | None = None) -> int:
         cases.append(("scaling", (rows, cols), int(h), args.scaling_route, False))
 
     for item in filter(None, args.closed_loop.split(",")):
-        h, m, k = (int(v) for v in item.split(":"))
+        *config, h, m, k = item.split(":")
+        config = config[0] if config else None
+        grid = (12, 12) if config == "grid12x12" else (4, 4)
         for r in filter(None, args.closed_loop_routes.split(",")):
-            cases.append((f"closed loop M={m}, {k} steps", (4, 4), h, r, (m, k)))
+            name = f"closed loop M={m}, {k} steps" + (f", {config}" if config else "")
+            cases.append((name, grid, int(h), r, (int(m), int(k), f"{config}.yaml" if config else None)))
 
     print(f"machine: {machine()}", flush=True)
     table = []
     for name, grid, H, route, extra in cases:
         if name.startswith("closed loop"):
-            out = run_closed_loop_case(H, *extra, route, args.time_limit, args.wall_limit)
+            m, k, config = extra
+            out = run_closed_loop_case(H, m, k, route, args.time_limit, args.wall_limit, config)
         else:
             out = run_case(grid, H, route, args.reps, extra, args.time_limit, args.wall_limit)
         row = _summary(name, grid, H, route, out)
