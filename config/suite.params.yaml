@@ -19,7 +19,7 @@ coordinator:
   ros__parameters:
     network_config: ""
     strategy: proposed
-    horizon: 40
+    horizon: 20
     control_period: 1
     solver_route: highs
     time_limit_s: 30.0          # half of T_s: a command is always in time

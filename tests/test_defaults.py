@@ -21,7 +21,7 @@ def test_the_horizon_and_time_limit_defaults_agree_across_entry_points():
     make_h = re.search(r"^H\s*\?=\s*(\d+)", (ROOT / "Makefile").read_text(), re.M).group(1)
     experiment = build_parser().parse_args(["--out", "x"])
     cli_h = experiment.horizon if experiment.horizon is not None else DEFAULT_HORIZON
-    assert DEFAULT_HORIZON == 40
+    assert DEFAULT_HORIZON == 20
     assert {
         "LP": ProblemSettings().horizon,
         "Coordinator": Coordinator(load_network()).horizon,

@@ -41,7 +41,7 @@ from .layout import Layout, build_layout
 STRATEGIES = ("proposed", "wdm", "nc", "sp")
 # The rolling horizon every entry point defaults to (mfd-experiment, the
 # coordinator node, mfd-suite, make run), measured in the README (Performance).
-DEFAULT_HORIZON = 40
+DEFAULT_HORIZON = 20
 
 
 def stage_lengths(horizon: int, fine_steps: int | None, coarse_step: int) -> tuple[int, ...]:
