@@ -70,11 +70,14 @@ def test_a_negative_or_fractional_iteration_budget_is_refused():
     for bad in (-1, 2.5):
         with pytest.raises(ValueError, match="warm_iteration_limit"):
             SolverSettings(warm_iteration_limit=bad)
+    with pytest.raises(ValueError, match="dual_edge_weight"):
+        SolverSettings(dual_edge_weight="fastest")
 
 
-def test_warm_and_cold_routes_agree_over_consecutive_states(case):
+@pytest.mark.parametrize("edge_weight", ["choose", "devex", "dantzig"])
+def test_warm_and_cold_routes_agree_over_consecutive_states(case, edge_weight):
     cpb, values = case
-    warm = LPSolver(cpb, SolverSettings(route="highs"))
+    warm = LPSolver(cpb, SolverSettings(route="highs", dual_edge_weight=edge_weight))
     cold = LPSolver(cpb, SolverSettings(route="highs-ipm"))
     objs = [(warm.solve(v).objective, cold.solve(v).objective) for v in values]
     assert all(np.isfinite(a) and a == pytest.approx(b, rel=1e-6) for a, b in objs)

@@ -38,6 +38,7 @@ from .problem import CoordinatorProblem, LPParameters
 IPM = "ipx"  # HiGHS's interior point, named explicitly
 ITERATION_LIMIT = "warm start iteration limit"
 MAX_ITERATIONS = 2**31 - 1  # HiGHS's default: no limit
+EDGE_WEIGHTS = {"choose": -1, "dantzig": 0, "devex": 1, "steepest-edge": 2}  # HiGHS's option values
 ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "cvxpy-clarabel", "cvxpy-highs")
 
 
@@ -58,6 +59,9 @@ class SolverSettings:
     # Performance): about 1 ms per warm iteration, and a cold interior point
     # costs about as much as 5000 of them.
     warm_iteration_limit: int = 5000
+    # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
+    # here), "devex" or "dantzig"
+    dual_edge_weight: str = "choose"
     threads: int = 1
 
     def __post_init__(self):
@@ -65,6 +69,8 @@ class SolverSettings:
             raise ValueError(f"route: unknown solver route {self.route!r} (one of {', '.join(ROUTES)})")
         if not self.time_limit_s > 0:
             raise ValueError(f"time_limit_s: must be positive, got {self.time_limit_s!r}")
+        if self.dual_edge_weight not in EDGE_WEIGHTS:
+            raise ValueError(f"dual_edge_weight: {self.dual_edge_weight!r} (one of {', '.join(EDGE_WEIGHTS)})")
         if not isinstance(self.warm_iteration_limit, (int, np.integer)) or self.warm_iteration_limit < 0:
             raise ValueError(
                 f"warm_iteration_limit: must be a whole number of iterations >= 0, got {self.warm_iteration_limit!r}"
@@ -229,6 +235,7 @@ class LPSolver:
         else:
             h.setOptionValue("solver", "simplex")
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
+            h.setOptionValue("simplex_dual_edge_weight_strategy", EDGE_WEIGHTS[self.settings.dual_edge_weight])
             method = "warm simplex" if has_basis else "cold simplex"
         # HiGHS counts iterations per run. Only a start from a basis has a budget:
         # a cold solve has nothing better to give way to.
