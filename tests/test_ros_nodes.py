@@ -220,3 +220,13 @@ def test_state_messages_decode_to_the_plant_state(recorded):
     assert_states_equal(state_from_msg(run.states[N]), sim.session.plant.state, atol=0.0)
     cmd = decode_command(read_bag(bag_path, {COMMAND_TOPIC}).messages[0].text, DIMS)
     assert (cmd.strategy, cmd.horizon, cmd.valid_until_step - cmd.valid_from_step) == ("proposed", H, 4)
+
+
+def test_the_coordinator_node_takes_the_lp_stages_and_the_iteration_budget(ros):
+    coord = ros.add(CoordinatorNode(context=ros.context, horizon=12, fine_steps=4, coarse_step=4,
+                                    warm_iteration_limit=300))
+    c = coord.service.coord
+    assert c.settings.stages == (1, 1, 1, 1, 4, 4) and c.lp.settings.warm_iteration_limit == 300
+    # a held plan can only execute one-step stages: refused at start, naming the parameter
+    with pytest.raises(ValueError, match="control_period"):
+        CoordinatorNode(context=ros.context, horizon=12, fine_steps=4, coarse_step=4, control_period=5)

@@ -34,9 +34,14 @@ PARAMS = (
     Param("strategy", "proposed", "control strategy (MODEL.md section 5)", STRATEGIES),
     Param("horizon", DEFAULT_HORIZON, "prediction horizon H in steps", minimum=1),
     Param("control_period", 1, "re-solve every this many steps, executing the plan in between", minimum=1),
+    Param("fine_steps", 0, "the LP's first stages of one step; the later ones are coarse_step steps long "
+          "(0: every stage one step)", minimum=0),
+    Param("coarse_step", 1, "length in steps of the LP's stages after fine_steps", minimum=1),
     Param("solver_route", "highs", "LP solver route", ROUTES),
     Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept", minimum=0, above=True),
     Param("solver_threads", 1, "solver threads", minimum=1),
+    Param("warm_iteration_limit", 5000, "route highs: dual simplex iterations of a warm start before the interior "
+          "point takes over (a count, so the choice does not depend on the machine's load)", minimum=0),
     Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)",
           minimum=1),
     Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step", minimum=0),
@@ -50,10 +55,12 @@ class CoordinatorNode(Node):
         super().__init__("coordinator", context=context, parameter_overrides=overrides(PARAMS, params))
         p = self.p = declare_params(self, PARAMS)
         net = load_network(p.network_config or None)
-        solver = SolverSettings(route=p.solver_route, time_limit_s=p.time_limit_s, threads=p.solver_threads)
+        solver = SolverSettings(route=p.solver_route, time_limit_s=p.time_limit_s, threads=p.solver_threads,
+                                warm_iteration_limit=p.warm_iteration_limit)
 
         def make() -> Coordinator:
-            return Coordinator(net, p.strategy, p.horizon, p.control_period, solver)
+            return Coordinator(net, p.strategy, p.horizon, p.control_period, solver,
+                               fine_steps=p.fine_steps or None, coarse_step=p.coarse_step)
 
         self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
         self.service = CommandService(
