@@ -251,6 +251,22 @@ def test_control_period_and_max_steps(config, tmp_path):
         check_png(out / name, min_bytes=3000)
 
 
+def test_a_zero_warm_budget_sends_every_warm_start_to_the_interior_point(config, tmp_path):
+    out = tmp_path / "w"
+    code = cli.main([
+        "--config", str(config), "--scenarios", "heavy", "--strategies", "proposed", "--horizon", "4",
+        "--max-steps", "4", "--warm-iterations", "1", "--out", str(out), "--no-progress", "--no-figures",
+    ])
+    assert code == 0
+    t = outputs.load_trajectory(out / "runs" / "heavy__proposed.npz")
+    methods = t["solve_method"].tolist()
+    assert methods[0] == "cold simplex"  # a cold start has no budget
+    # a warm start that needs more than one iteration gives way; one that needs none does not
+    assert set(methods[1:]) <= {"interior point after warm stall", "warm simplex"}
+    assert "interior point after warm stall" in methods[1:]
+    assert json.loads((out / "run_info.json").read_text())["options"]["warm_iteration_limit"] == 1
+
+
 def test_open_loop_mode(config, tmp_path):
     out = tmp_path / "ol"
     code = cli.main([

@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"solver route, one of {', '.join(ROUTES)} (default: highs)")
     ap.add_argument("--time-limit", type=_positive_float, metavar="S",
                     help="time limit per solve in seconds (default: the solver settings' default)")
+    ap.add_argument("--warm-iterations", type=_positive_int, metavar="N",
+                    help="route highs: dual simplex iterations of a warm start before the interior point takes over "
+                    "(default: the solver settings' default, 5000)")
     ap.add_argument("--jobs", type=_positive_int, metavar="N",
                     help="parallel worker processes (default: usable cores, at most the number of runs)")
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed for anything random (default: 0)")
@@ -160,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps, args.seed,
-                args.execution, args.fine_steps, args.coarse_step)
+                args.execution, args.fine_steps, args.coarse_step, args.warm_iterations)
         for sc in scenarios
         for st in args.strategies
     ]
@@ -186,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             "coarse_step": args.coarse_step,
             "solver": args.solver,
             "time_limit_s": args.time_limit,
+            "warm_iteration_limit": args.warm_iterations,
             "jobs": jobs,
             "seed": args.seed,
             "max_steps": args.max_steps,

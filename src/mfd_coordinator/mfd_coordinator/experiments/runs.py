@@ -48,6 +48,7 @@ class RunSpec:
     execution: str = "predicted"  # mpc: the basis of a held plan's shares (plan.py)
     fine_steps: int | None = None  # mpc: the LP's stages (ProblemSettings); None: one step each
     coarse_step: int = 1
+    warm_iteration_limit: int | None = None  # route highs; None: the solver's default
 
     @property
     def key(self) -> str:
@@ -82,6 +83,8 @@ def _solver_settings(spec: RunSpec) -> SolverSettings:
     kw = {"route": spec.solver}
     if spec.time_limit_s is not None:
         kw["time_limit_s"] = spec.time_limit_s
+    if spec.warm_iteration_limit is not None:
+        kw["warm_iteration_limit"] = spec.warm_iteration_limit
     return SolverSettings(**kw)
 
 
