@@ -16,7 +16,6 @@ from mfd_coordinator.problem import (
 )
 from mfd_coordinator.solvers import LPSolver
 from mfd_coordinator.state_io import lp_parameters
-from mfd_sim.model import demand_series
 from mfd_sim.network import network_from_dict
 from mfd_sim.plant import Plant, empty_state
 from netfactory import single_dict
@@ -81,7 +80,7 @@ def test_a_coarse_stage_moves_its_steps_worth_of_flow():
     assert res.objective == pytest.approx(117.0 + 3 * 105.3, abs=1e-5)
 
 
-def test_a_plan_on_stages_commands_only_its_one_step_stages(tmp_path):
+def test_a_plan_on_stages_commands_only_its_one_step_stages():
     net, s = _one_region(90.0)
     coord = Coordinator(net, horizon=12, fine_steps=4, coarse_step=4)
     assert len(coord.cpb.settings.stages) == 6

@@ -49,21 +49,20 @@ def test_a_stalled_warm_start_is_finished_by_the_interior_point_whose_basis_seed
             assert np.all(warm.values[name] >= -1e-6)
 
 
-def test_the_warm_budget_counts_iterations_not_seconds(case):
-    """The same sequence of solves takes the same way with any time limit the solves fit in."""
+def test_exactly_the_warm_starts_over_the_iteration_budget_give_way(case):
     cpb, values = case
     probe = LPSolver(cpb, SolverSettings(route="highs"))
-    iterations = [probe.solve(v).iterations for v in values]
-    limit = max(iterations[1:]) - 1  # the costliest warm start stalls, the others do not
-    ways = []
-    for time_limit in (30.0, 600.0):
-        lp = LPSolver(cpb, SolverSettings(route="highs", warm_iteration_limit=limit, time_limit_s=time_limit))
-        ways.append([lp.solve(v).method for v in values])
-    assert ways[0] == ways[1]
-    assert ways[0][0] == "cold simplex" and "interior point after warm stall" in ways[0]
-    assert [w for w, it in zip(ways[0][1:], iterations[1:]) if it <= limit] == ["warm simplex"] * sum(
-        it <= limit for it in iterations[1:]
-    )
+    first_warm = [probe.solve(v) for v in values][1]
+    assert first_warm.method == "warm simplex" and first_warm.iterations >= 2
+    limit = first_warm.iterations - 1  # the first warm start (same basis as the probe's) stalls
+    lp = LPSolver(cpb, SolverSettings(route="highs", warm_iteration_limit=limit))
+    results = [lp.solve(v) for v in values]
+    assert results[0].method == "cold simplex" and results[1].method == "interior point after warm stall"
+    for r, v in zip(results, values):
+        assert r.ok and r.objective == pytest.approx(probe.solve(v).objective, rel=1e-6, abs=1e-6)
+    for r in results[1:]:
+        # a stalled solve reports its warm iterations (the whole budget) plus the interior point's
+        assert (r.method == "warm simplex") == (r.iterations <= limit), (r.method, r.iterations, limit)
 
 
 def test_a_negative_or_fractional_iteration_budget_is_refused():

@@ -130,6 +130,16 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None)
         q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
 
 
+def _grid_of(config: str) -> tuple[int, int]:
+    """(rows, cols) of a packaged network file's grid, for the table; (regions, 1) if it is none."""
+    from mfd_sim.network import load_network, packaged_config
+
+    from .experiments.figures import grid_shape
+
+    net = load_network(packaged_config(f"{config}.yaml"))
+    return grid_shape(net) or (net.n_regions, 1)
+
+
 def run_case(grid, horizon, route, reps=3, naive=False, time_limit=120.0, wall_limit=900.0, first_step=30):
     """Run one case in a child process; returns what it reported before finishing or the wall limit."""
     return _run_child(_case, (grid, horizon, route, reps, naive, time_limit, first_step), wall_limit)
@@ -278,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     for item in filter(None, args.closed_loop.split(",")):
         *config, h, m, k = item.split(":")
         config = config[0] if config else None
-        grid = (12, 12) if config == "grid12x12" else (4, 4)
+        grid = _grid_of(config) if config else (4, 4)
         for r in filter(None, args.closed_loop_routes.split(",")):
             name = f"closed loop M={m}, {k} steps" + (f", {config}" if config else "")
             cases.append((name, grid, int(h), r, (int(m), int(k), f"{config}.yaml" if config else None)))

@@ -2,7 +2,8 @@
 
 Units are vehicles and steps (not veh/h): every flow variable is the number of
 vehicles moved during one stage, every state the number present after it, and
-the objective is in vehicle-steps.
+the objective is in vehicle-steps.  That keeps all coefficients near 1 (v_f*T_s/L,
+w*T_s/L, B*T_s), which conditions the problem well.
 
 The horizon of H steps is divided into stages (`ProblemSettings.stages`):
 one step each at first, then, optionally, longer ones, as is common in MPC.
@@ -10,8 +11,7 @@ A stage of Delta steps moves Delta times a step's flow bounds (capacities,
 the MFD), at the state of its start; its demand and known releases are those
 of its steps; an EV connected in a stage is released in the stage holding
 the step tau_l steps after that stage's start; and its state counts Delta
-times in the objective. With one-step stages this is MODEL.md's LP exactly.  That keeps all coefficients near 1 (v_f*T_s/L,
-w*T_s/L, B*T_s), which conditions the problem well.
+times in the objective. With one-step stages this is MODEL.md's LP exactly.
 
 The data that change from one solve to the next (initial state, demand
 forecast, release schedule of connected EVs) are `cp.Parameter`s that enter
@@ -153,6 +153,7 @@ class CoordinatorProblem:
     settings: ProblemSettings
     layout: Layout
     problem: cp.Problem
+    stage_sum: sp.csr_matrix  # (K, H) per-step demand and releases -> per stage (`stage_sums`), built once
     params: dict = field(default_factory=dict)
     vars: dict = field(default_factory=dict)
 
@@ -162,7 +163,7 @@ class CoordinatorProblem:
             if name == "send0" and value is None:
                 value = self.no_send_bound
             if name in ("demand", "release"):  # per step -> per stage
-                value = stage_sums(self.settings.stages) @ np.asarray(value, dtype=float)
+                value = self.stage_sum @ np.asarray(value, dtype=float)
             p.value = np.asarray(value, dtype=float).reshape(p.shape)
 
     @property
@@ -403,4 +404,5 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     else:
         objective = objective + settings.weight(net) * unfulfilled
     problem = cp.Problem(cp.Minimize(objective), cons + nonneg)
-    return CoordinatorProblem(net=net, settings=settings, layout=lay, problem=problem, params=p, vars=v)
+    return CoordinatorProblem(net=net, settings=settings, layout=lay, problem=problem, params=p, vars=v,
+                              stage_sum=stage_sums(stages))

@@ -55,9 +55,9 @@ class SolverSettings:
     # iterations gives way to a cold interior-point solve (within time_limit_s).
     # Warm re-solves mostly take a few hundred iterations but, in a congested
     # network, a few stall for many thousands; the interior point's time hardly
-    # depends on the state.  Measured on the 16-region case at H = 20 (README,
-    # Performance): about 1 ms per warm iteration, and a cold interior point
-    # costs about as much as 5000 of them.
+    # depends on the state.  Measured on the 16-region case at H = 20 (heavy):
+    # about 1 ms per warm iteration, and a cold interior point 5-6 s, so about
+    # 5000 of them.  Large networks need more (README, Performance: 144 regions).
     warm_iteration_limit: int = 5000
     # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
     # here), "devex" or "dantzig"

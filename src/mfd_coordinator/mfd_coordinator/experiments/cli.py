@@ -24,7 +24,7 @@ from pathlib import Path
 from mfd_sim.network import ConfigError, load_network, packaged_config
 
 from ..plan import EXECUTIONS
-from ..problem import DEFAULT_HORIZON, STRATEGIES
+from ..problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
 from ..solvers import ROUTES
 from . import figures as figs
 from .outputs import (
@@ -146,9 +146,11 @@ def _resolve(args) -> tuple:
     if args.fine_steps is not None and not args.mode.startswith("mpc"):
         raise UsageError("--fine-steps: only for the rolling horizon (--mode mpc or mpc-lp): an open-loop plan "
                          "executes every stage")
-    if args.fine_steps is not None and args.coarse_step > 1 and args.control_period > args.fine_steps:
-        raise UsageError(f"--control-period: {args.control_period} steps, more than --fine-steps {args.fine_steps}: "
-                         "a held plan executes only one-step stages")
+    horizon = args.horizon or DEFAULT_HORIZON
+    plan_steps = ProblemSettings(horizon=horizon, fine_steps=args.fine_steps, coarse_step=args.coarse_step).plan_steps
+    if args.mode.startswith("mpc") and args.control_period > plan_steps:
+        raise UsageError(f"--control-period: {args.control_period} steps, more than the LP's {plan_steps} one-step "
+                         "stages (--fine-steps): a held plan executes only one-step stages")
     return config_path, net, scenarios
 
 
