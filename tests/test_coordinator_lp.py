@@ -483,8 +483,9 @@ def test_later_steps_take_shares_of_the_predicted_or_the_measured_state(congeste
     H = 4
     res, par, cpb = solve(net, s, H, forecast=demand_series(net, sc, s.step, H), transfer_cost=1e-3)
     lay = cpb.layout
-    predicted = planned_commands(net, lay, res.values, par, execution="predicted")
-    measured = planned_commands(net, lay, res.values, par, execution="measured")
+    # the shares' basis alone; the guard against a fuller region is tested apart
+    predicted = planned_commands(net, lay, res.values, par, execution="predicted", guard=False)
+    measured = planned_commands(net, lay, res.values, par, execution="measured", guard=False)
     # step 1 against the predicted state: planned flow / S at the predicted n(0)
     n_pred = res.values["n"][0].reshape(s.n.shape)
     send1 = sending_flow(net, n_pred).reshape(-1)
@@ -640,3 +641,62 @@ def test_a_later_step_gives_a_layers_excess_to_its_regions_other_layers():
     send = sending_flow(net, n[1])
     np.testing.assert_allclose(send[0, 0], [1.62, 3.78])
     np.testing.assert_allclose(cmd.route[e12, 0] * send[0, 0], [1.62, 2.62], rtol=1e-12)
+
+
+def _held_line_plan(admit_all: bool):
+    """Line 1 - 2 (origin 1, destination 2), one group, T_s = 36 s: free flow sends 0.6 of a region a step.
+
+    The plan predicts 10 vehicles in each region at the start of step 1 and 5
+    in the buffer; at step 1 it sends region 1's 6 over 1 -> 2, exits region
+    2's 6 and admits the 5: after it, 9 in region 1 and 10 in region 2.
+    """
+    from mfd_coordinator.layout import build_layout
+    from mfd_coordinator.plan import PlannedCommands
+
+    net = network_from_dict(line_dict(2, groups=G0))
+    lay = build_layout(net)
+    e12 = int(np.nonzero((net.edges[:, 0] == 0) & (net.edges[:, 1] == 1))[0][0])
+    zeros = lambda *shape: np.zeros((2, *shape))  # noqa: E731
+    transfer = np.zeros((2, lay.E, lay.D, lay.G))
+    transfer[1, e12] = 6.0
+    flows = {"transfer": transfer.reshape(2, -1), "to_station": zeros(len(lay.ev_layers)),
+             "exit": np.array([[0.0], [6.0]]), "connect": zeros(len(lay.ev_layers)), "admit": np.array([[0.0], [5.0]])}
+    basis = {"n": np.full((2, lay.R, lay.D, lay.G), 10.0), "buffer": np.array([[0.0], [5.0]]),
+             "queue": zeros(len(lay.ev_layers)), "demand": zeros(lay.O * lay.D * lay.G)}
+    after = np.array([[10.0, 10.0], [9.0, 10.0]])
+    return net, e12, PlannedCommands(net, lay, flows, basis, "predicted", admit_all, after)
+
+
+def test_a_held_step_cuts_the_inflow_into_a_region_fuller_than_planned():
+    # Measured at step 1: region 2 holds 20, not 10. It exits 0.6 * 20 = 12; of
+    # region 1's 6 planned crossings only 10 - (20 - 12) = 2 keep it at the
+    # plan's 10, so the route share is 1/3. Region 1 keeps the other 4: it is
+    # not cut itself (its admissions still fit its own prediction).
+    net, e12, cmds = _held_line_plan(admit_all=False)
+    state = empty_state(net)
+    state.step = 1
+    state.n[:, 0, 0] = [10.0, 20.0]
+    state.buffer[0, 0, 0] = 5.0
+    state.requested = 35.0
+    np.testing.assert_allclose(cmds.command(1).route[e12, 0, 0], 1.0)
+    cmd = cmds.command(1, state)
+    np.testing.assert_allclose(cmd.route[e12, 0, 0], 1.0 / 3.0, rtol=1e-12)
+    np.testing.assert_allclose(cmd.admission[0, 0, 0], 1.0)
+    rec = Plant(net, None, state).step(cmd)
+    np.testing.assert_allclose(rec.density * net.length_km, [10.0 - 2.0 + 5.0, 10.0], rtol=1e-12)
+
+
+def test_a_held_step_cuts_admissions_unless_the_strategy_admits_all():
+    # Measured at step 1: as predicted, but 50 vehicles wait, not 5. The plan's
+    # admission share (5 of 5) would admit all 50 and leave 10 - 6 + 50 = 54 in
+    # region 1 against the plan's 9: cut to 5 of 50. Without demand management
+    # (wdm) the origin still admits everything.
+    for admit_all, share in ((False, 0.1), (True, 1.0)):
+        net, e12, cmds = _held_line_plan(admit_all)
+        state = empty_state(net)
+        state.step = 1
+        state.n[:, 0, 0] = [10.0, 10.0]
+        state.buffer[0, 0, 0] = 50.0
+        cmd = cmds.command(1, state)
+        np.testing.assert_allclose(cmd.admission[0, 0, 0], share, rtol=1e-12)
+        np.testing.assert_allclose(cmd.route[e12, 0, 0], 1.0)

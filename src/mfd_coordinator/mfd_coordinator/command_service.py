@@ -139,7 +139,7 @@ class CommandService:
         else:
             self.log("warning", f"step {k}: no forecast covers this step")
         if cmd is None:
-            cmd = self._held_plan_command(k)
+            cmd = self._held_plan_command(state)
             if cmd is None:
                 self.log("warning", f"step {k}: no plan to fall back on, no command sent")
                 return None
@@ -149,9 +149,9 @@ class CommandService:
         self.answered += 1
         return text
 
-    def _held_plan_command(self, step: int) -> PlantCommand | None:
+    def _held_plan_command(self, state: PlantState) -> PlantCommand | None:
         plan = self.coord.plan
-        return plan.command_at(step) if plan is not None else None
+        return plan.command_at(state.step, state) if plan is not None else None
 
     def _encode(self, cmd: PlantCommand, k: int, status: str, objective, solve_time: float) -> str:
         return command_text(

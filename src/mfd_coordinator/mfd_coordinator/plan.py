@@ -26,6 +26,16 @@ region after step 0, where the LP's per-layer bound is looser than one speed
 per region), the excess goes to the region's other moving layers, keeping
 the planned regional outflow (`_within_sending_flows`); what still exceeds
 is scaled down (`clamped_command`).
+
+A held plan's later step is also kept from filling a region beyond the
+vehicles the plan predicted for it after that step (`_no_fuller_than_planned`,
+against the measured state): where the plant has fallen behind the plan (a
+congested region sends less than the LP's per-layer bounds assumed), the
+step's inflows into that region (transfers, and admissions unless the
+strategy admits all) are scaled down to what keeps it at the plan's
+occupancy.  Vehicles so held stay upstream, where the same rule applies at
+the next step, so a shortfall backs up towards the origins' buffers instead
+of into a jam.  Outflows, exits and station arrivals are never cut.
 """
 
 from __future__ import annotations
@@ -101,13 +111,16 @@ class PlannedCommands(Sequence):
     would be wasted work.
     """
 
-    def __init__(self, net: Network, lay: Layout, flows: dict, basis: dict, execution: str, admit_all: bool):
+    def __init__(self, net: Network, lay: Layout, flows: dict, basis: dict, execution: str, admit_all: bool,
+                 after: np.ndarray | None = None):
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
         self.net = net
         self._lay = lay
         self._flows = flows  # per step, flat LP layouts
         self._basis = basis  # predicted state at the start of each step: n (R,D,G), buffer, queue, demand
+        # (steps, R) vehicles per region the plan predicts after each step; None: later steps unguarded
+        self._after = after
         self.execution = execution
         self._admit_all = admit_all
         self._cache: dict[int, PlantCommand] = {}
@@ -136,10 +149,46 @@ class PlannedCommands(Sequence):
                 "queue": state.queue.reshape(-1)[lay.ev_layers],
                 "demand": self._basis["demand"][j],
             }
-            return self._build(j, basis)
-        if j not in self._cache:
-            self._cache[j] = self._build(j, {k: v[j] for k, v in self._basis.items()})
-        return self._cache[j]
+            cmd = self._build(j, basis)
+        else:
+            if j not in self._cache:
+                self._cache[j] = self._build(j, {k: v[j] for k, v in self._basis.items()})
+            cmd = self._cache[j]
+        if j > 0 and state is not None and self._after is not None:
+            return self._no_fuller_than_planned(cmd, j, state)
+        return cmd
+
+    def _no_fuller_than_planned(self, cmd: PlantCommand, j: int, state: PlantState) -> PlantCommand:
+        """`cmd` with each region's inflows cut to what keeps it at the plan's occupancy after step j.
+
+        What the command makes the plant do at the measured state: each region
+        loses its outflow (shares of the measured sending flows), gains the EVs
+        due off its chargers, and receives the inflows (transfers in,
+        admissions).  Where that would leave more vehicles than the plan
+        predicts, the inflows are scaled down by one factor per receiving
+        region, to zero at most. Step 0 needs no such guard: the LP bounds it
+        by the measured sending flows.
+        """
+        net, lay = self.net, self._lay
+        src, dst = net.edges[:, 0], net.edges[:, 1]
+        send = sending_flow(net, state.n)
+        crossing = (send[src] * cmd.route).sum(axis=(1, 2))  # (E,)
+        out_r = np.bincount(src, crossing, lay.R) + (send * cmd.charge).sum(axis=(1, 2))
+        np.add.at(out_r, net.destinations, send[net.destinations, np.arange(lay.D), 0] * cmd.exit)
+        available = state.buffer + self._basis["demand"][j].reshape(state.buffer.shape)
+        in_r = np.bincount(dst, crossing, lay.R)
+        np.add.at(in_r, net.origins, (available * cmd.admission).sum(axis=(1, 2)))
+        released_r = state.release[..., 0].sum(axis=(1, 2))
+        room = np.maximum(self._after[j] - (state.n.sum(axis=(1, 2)) - out_r + released_r), 0.0)
+        cut = in_r > room + ZERO_FLOW
+        if not cut.any():
+            return cmd
+        factor = np.where(cut, room / np.where(cut, in_r, 1.0), 1.0)
+        guarded = cmd.copy()
+        guarded.route *= factor[dst][:, None, None]
+        if not self._admit_all:  # without demand management the origins admit what they can
+            guarded.admission *= factor[net.origins][:, None, None]
+        return guarded
 
     def _within_sending_flows(self, f: dict, send: np.ndarray) -> dict:
         """The step's flows with no layer sending more than its sending flow, the region's total kept.
@@ -210,11 +259,14 @@ def planned_commands(
     admit_all: bool = False,
     steps: int | None = None,
     execution: str = "predicted",
+    guard: bool = True,
 ) -> PlannedCommands:
     """Commands for the first `steps` (default all) planned steps of an LP solution, built lazily.
 
-    Raises ValueError at once if the solution is not finite or its first
-    command is not valid, so a bad plan is refused when it is made.
+    `guard`: a later step asked for against a measured state fills no region
+    beyond the plan's prediction (module docstring). Raises ValueError at once
+    if the solution is not finite or its first command is not valid, so a bad
+    plan is refused when it is made.
     """
     H = values["n"].shape[0]
     steps = H if steps is None else min(steps, H)
@@ -229,7 +281,8 @@ def planned_commands(
         "queue": np.vstack([params.queue0[None], values["queue"][: steps - 1]]),
         "demand": params.demand[:steps],
     }
-    cmds = PlannedCommands(net, lay, flows, basis, execution, admit_all)
+    after = np.maximum(values["n"][:steps], 0.0) @ lay.layer_region.T if guard else None
+    cmds = PlannedCommands(net, lay, flows, basis, execution, admit_all, after)
     cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
     return cmds
 
