@@ -254,8 +254,10 @@ def test_failed_solves_use_the_previous_plan_then_the_default_command(monkeypatc
     assert log[6][2].start_step == 5 and coord.plan.start_step == 6  # recovered, re-solving every step
 
 
-def test_real_time_limit_triggers_the_fallback():
-    # a genuine time-out: the first solve has time, then the limit drops to 1 us
+def test_real_time_limit_triggers_the_fallback_while_a_plan_lasts():
+    # a genuine time-out: the first solve has time, then the limit drops to 1 us.
+    # Once the plan has run out (step 6), the solve has nothing to fall back on
+    # and gets a whole sampling interval: it succeeds, and the next falls back again
     net = load_network()
     sc = net.scenario("heavy")
     coord = Coordinator(net, "proposed", 6)
@@ -268,16 +270,20 @@ def test_real_time_limit_triggers_the_fallback():
         assert_clean(cmd, net)
         statuses.append(coord.last_status)
         plant.step(cmd)
-    assert [s.source for s in statuses] == ["solve"] + ["fallback-plan"] * 5 + ["default"] * 2
-    assert all("time limit" in s.solver_status for s in statuses[1:])
+    assert [s.source for s in statuses] == ["solve"] + ["fallback-plan"] * 5 + ["solve", "fallback-plan"]
+    assert all("time limit" in s.solver_status for i, s in enumerate(statuses) if i not in (0, 6))
+    assert coord.plan.start_step == 6 and statuses[6].solver_status == "optimal"
 
 
 @pytest.mark.parametrize("route", ["highs", "clarabel"])
-def test_time_limit_from_the_start_runs_on_the_default_command(route):
+def test_a_solve_with_no_plan_to_fall_back_on_gets_a_sampling_interval(route):
+    # a 1 us limit from the start: the first solve still has T_s (nothing to fall
+    # back on but the uncontrolled default), the next ones time out onto its plan
     net = grid2(groups=EVS, mean=3000.0)
     res = run_closed_loop(net, net.scenario("s"), horizon=6, max_steps=4,
                           solver=SolverSettings(route=route, time_limit_s=1e-6))
-    assert [s.source for s in res.statuses] == ["default"] * 4
+    assert [s.source for s in res.statuses] == ["solve"] + ["fallback-plan"] * 3
+    assert all("time" in s.solver_status for s in res.statuses[1:])  # "time limit reached", "maxtime"
     assert np.isfinite(res.metrics.total_time_spent_veh_h)
 
 

@@ -65,8 +65,22 @@ def test_exactly_the_warm_starts_over_the_iteration_budget_give_way(case):
         assert (r.method == "warm simplex") == (r.iterations <= limit), (r.method, r.iterations, limit)
 
 
+def test_the_default_budget_grows_with_the_lp():
+    from mfd_coordinator.solvers import warm_budget
+
+    auto = SolverSettings()
+    # 0.175 iterations per variable, at least 5000: the default case at H = 20 has
+    # 27,920 variables (4886 -> 5000), 144 regions at H = 20 have 517,600
+    assert warm_budget(auto, 27_920) == 5000
+    assert warm_budget(auto, 517_600) == 90_580
+    assert warm_budget(SolverSettings(warm_iteration_limit=300), 517_600) == 300
+    net = load_network()
+    lp = LPSolver(build_problem(net, ProblemSettings(horizon=40)))
+    assert lp.warm_iteration_limit == round(0.175 * lp.sizes()["variables"]) > 5000
+
+
 def test_a_negative_or_fractional_iteration_budget_is_refused():
-    for bad in (-1, 2.5):
+    for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="warm_iteration_limit"):
             SolverSettings(warm_iteration_limit=bad)
     with pytest.raises(ValueError, match="dual_edge_weight"):

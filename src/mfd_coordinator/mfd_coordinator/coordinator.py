@@ -91,7 +91,7 @@ class Coordinator:
     def solve(self, state: PlantState, forecast: np.ndarray) -> tuple[Plan | None, StepStatus]:
         """Solve from `state`; returns the new plan (None on failure) and the status."""
         values = lp_parameters(self.net, self.cpb.layout, state, forecast, self.horizon)
-        res = self.lp.solve(values)
+        res = self.lp.solve(values, self._time_limit(state.step))
         st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations, res.objective,
                         res.method)
         if not res.ok:
@@ -109,6 +109,18 @@ class Coordinator:
             return None, st
         predicted = flows["n"] @ self.cpb.layout.layer_region.T
         return Plan(state.step, cmds, res.objective, res.status, predicted, flows), st
+
+    def _time_limit(self, step: int) -> float | None:
+        """None (the solver's limit) while a plan covers `step`; else at least one sampling interval.
+
+        With no plan to fall back on (the first solve, or every plan run out),
+        a failed solve leaves only the uncontrolled default command, so the
+        solve may take the whole interval the command is for.  On 144 regions
+        the first, cold solve takes about 42 s, more than the default 30 s.
+        """
+        if self.plan is not None and self.plan.valid_until >= step:
+            return None
+        return max(self.lp.settings.time_limit_s, self.net.sampling_time_s)
 
     def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
         due = (

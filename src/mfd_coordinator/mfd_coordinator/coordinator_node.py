@@ -38,10 +38,12 @@ PARAMS = (
           "(0: every stage one step)", minimum=0),
     Param("coarse_step", 1, "length in steps of the LP's stages after fine_steps", minimum=1),
     Param("solver_route", "highs", "LP solver route", ROUTES),
-    Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept", minimum=0, above=True),
+    Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept (with no plan "
+          "to fall back on, at least one sampling interval)", minimum=0, above=True),
     Param("solver_threads", 1, "solver threads", minimum=1),
-    Param("warm_iteration_limit", 5000, "route highs: dual simplex iterations of a warm start before the interior "
-          "point takes over (a count, so the choice does not depend on the machine's load)", minimum=0),
+    Param("warm_iteration_limit", -1, "route highs: dual simplex iterations of a warm start before the interior "
+          "point takes over (a count, so the choice does not depend on the machine's load; -1: from the LP's size)",
+          minimum=-1),
     Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)",
           minimum=1),
     Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step", minimum=0),
@@ -56,7 +58,7 @@ class CoordinatorNode(Node):
         p = self.p = declare_params(self, PARAMS)
         net = load_network(p.network_config or None)
         solver = SolverSettings(route=p.solver_route, time_limit_s=p.time_limit_s, threads=p.solver_threads,
-                                warm_iteration_limit=p.warm_iteration_limit)
+                                warm_iteration_limit=None if p.warm_iteration_limit < 0 else p.warm_iteration_limit)
 
         def make() -> Coordinator:
             return Coordinator(net, p.strategy, p.horizon, p.control_period, solver,

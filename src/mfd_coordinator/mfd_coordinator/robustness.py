@@ -639,13 +639,8 @@ class _FailingSolves:
         lp = self.coord.lp
         if self.mode == "time-limit":
             # a warm re-solve that needs no iteration may finish within any limit: start cold
-            settings = lp.settings
             lp._highs = None
-            lp.settings = dataclasses.replace(settings, time_limit_s=1e-9)
-            try:
-                return self._lp_solve(values, *args, **kwargs)
-            finally:
-                lp.settings = settings
+            return self._lp_solve(values, time_limit_s=1e-9)
         if self.mode == "infeasible":
             # a million EVs on every charger: more than any station holds, whatever the plan
             bad = dataclasses.replace(values, chargers0=np.full_like(values.chargers0, 1e6))

@@ -55,10 +55,8 @@ class SolverSettings:
     # iterations gives way to a cold interior-point solve (within time_limit_s).
     # Warm re-solves mostly take a few hundred iterations but, in a congested
     # network, a few stall for many thousands; the interior point's time hardly
-    # depends on the state.  Measured on the 16-region case at H = 20 (heavy):
-    # about 1 ms per warm iteration, and a cold interior point 5-6 s, so about
-    # 5000 of them.  Large networks need more (README, Performance: 144 regions).
-    warm_iteration_limit: int = 5000
+    # depends on the state.  None: from the LP's size (`warm_budget`).
+    warm_iteration_limit: int | None = None
     # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
     # here), "devex" or "dantzig"
     dual_edge_weight: str = "choose"
@@ -71,10 +69,30 @@ class SolverSettings:
             raise ValueError(f"time_limit_s: must be positive, got {self.time_limit_s!r}")
         if self.dual_edge_weight not in EDGE_WEIGHTS:
             raise ValueError(f"dual_edge_weight: {self.dual_edge_weight!r} (one of {', '.join(EDGE_WEIGHTS)})")
-        if not isinstance(self.warm_iteration_limit, (int, np.integer)) or self.warm_iteration_limit < 0:
+        limit = self.warm_iteration_limit
+        if limit is not None and (not isinstance(limit, (int, np.integer)) or isinstance(limit, bool) or limit < 0):
             raise ValueError(
-                f"warm_iteration_limit: must be a whole number of iterations >= 0, got {self.warm_iteration_limit!r}"
+                f"warm_iteration_limit: must be a whole number of iterations >= 0 (or None: from the LP's size), "
+                f"got {limit!r}"
             )
+
+
+# The warm start's default budget grows with the LP: a cold interior point costs
+# more, relative to one simplex iteration, the larger the LP. Measured: on the
+# 16-region case at H = 20 (27,920 variables, heavy) about 1 ms per warm
+# iteration against 5-6 s for a cold interior point, so about 5000; on 144
+# regions at H = 20 (517,600 variables) the interior point did not finish in
+# 60 s, while a budget of 50,000 let every warm start finish (README,
+# Performance). So 0.175 iterations per variable, at least 5000.
+WARM_ITERATIONS_MIN = 5000
+WARM_ITERATIONS_PER_VARIABLE = 0.175
+
+
+def warm_budget(settings: SolverSettings, variables: int) -> int:
+    """The warm start's iteration budget: the setting, or from the LP's size when it is None."""
+    if settings.warm_iteration_limit is not None:
+        return int(settings.warm_iteration_limit)
+    return max(WARM_ITERATIONS_MIN, round(WARM_ITERATIONS_PER_VARIABLE * variables))
 
 
 @dataclass
@@ -100,6 +118,11 @@ class LPSolver:
         self._highs = None
         self._solved_once = False
         self._extract_structure()
+
+    @property
+    def warm_iteration_limit(self) -> int:
+        """Route highs: the warm start's iteration budget for this LP (`warm_budget`)."""
+        return warm_budget(self.settings, self._n)
 
     # -- data extraction -------------------------------------------------------------
     def _problem_data(self) -> dict:
@@ -164,20 +187,22 @@ class LPSolver:
         return out
 
     # -- routes ----------------------------------------------------------------------
-    def solve(self, values: LPParameters) -> SolveResult:
+    def solve(self, values: LPParameters, time_limit_s: float | None = None) -> SolveResult:
+        """Solve with `values`; `time_limit_s` overrides the settings' limit for this solve."""
+        limit = self.settings.time_limit_s if time_limit_s is None else float(time_limit_s)
         t0 = time.perf_counter()
         try:
             self.cpb.set_parameters(values)
             route = self.settings.route
             if route.startswith("cvxpy-"):
-                return self._solve_cvxpy(route, t0)
+                return self._solve_cvxpy(route, t0, limit)
             data = self._problem_data()
             if route.startswith("clarabel"):
-                return self._solve_clarabel(data, t0, route.partition("-")[2] or "auto")
+                return self._solve_clarabel(data, t0, route.partition("-")[2] or "auto", limit)
             if route == "highs-ipm":
-                return self._solve_highs(data, t0, warm=False, limit=self.settings.time_limit_s)
-            res = self._solve_highs(data, t0, warm=True, limit=self.settings.time_limit_s)
-            left = self.settings.time_limit_s - res.solve_time_s
+                return self._solve_highs(data, t0, warm=False, limit=limit)
+            res = self._solve_highs(data, t0, warm=True, limit=limit)
+            left = limit - res.solve_time_s
             if res.ok or left <= 0 or res.status != ITERATION_LIMIT:
                 return res
             # with crossover, the interior point's solution comes with an optimal
@@ -239,7 +264,7 @@ class LPSolver:
             method = "warm simplex" if has_basis else "cold simplex"
         # HiGHS counts iterations per run. Only a start from a basis has a budget:
         # a cold solve has nothing better to give way to.
-        h.setOptionValue("simplex_iteration_limit", int(self.settings.warm_iteration_limit if has_basis else MAX_ITERATIONS))
+        h.setOptionValue("simplex_iteration_limit", int(self.warm_iteration_limit if has_basis else MAX_ITERATIONS))
         # HiGHS measures time_limit against the instance's total run time, which
         # keeps growing across warm re-solves: give each solve its own budget.
         h.setOptionValue("time_limit", float(h.getRunTime() + limit))
@@ -274,7 +299,7 @@ class LPSolver:
                 self._highs = h
         return res
 
-    def _solve_clarabel(self, data, t0, direct_solve_method: str) -> SolveResult:
+    def _solve_clarabel(self, data, t0, direct_solve_method: str, limit: float) -> SolveResult:
         import clarabel
 
         A = self._A_csc
@@ -283,7 +308,7 @@ class LPSolver:
         st = clarabel.DefaultSettings()
         st.verbose = False
         st.direct_solve_method = direct_solve_method
-        st.time_limit = float(self.settings.time_limit_s)
+        st.time_limit = limit
         st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = self.settings.tolerance
         t1 = time.perf_counter()
         solver = clarabel.DefaultSolver(P, data["c"], A, data["b"], cones, st)
@@ -304,13 +329,13 @@ class LPSolver:
             res.values = self._unpack(np.asarray(sol.x))
         return res
 
-    def _solve_cvxpy(self, route, t0) -> SolveResult:
+    def _solve_cvxpy(self, route, t0, limit: float) -> SolveResult:
         prob = self.cpb.problem
         if route == "cvxpy-highs":
-            opts = {"solver": IPM, "run_crossover": "off", "time_limit": float(self.settings.time_limit_s)}
+            opts = {"solver": IPM, "run_crossover": "off", "time_limit": limit}
             prob.solve(solver=cp.HIGHS, highs_options=opts)
         else:
-            prob.solve(solver=cp.CLARABEL, time_limit=float(self.settings.time_limit_s))
+            prob.solve(solver=cp.CLARABEL, time_limit=limit)
         t1 = time.perf_counter()
         ok = prob.status == cp.OPTIMAL
         stats = prob.solver_stats
