@@ -1,24 +1,33 @@
 """In-process ROS for tests: an own Context per test, a unique domain, bounded spins.
 
-Every test gets a ROS domain of its own (derived from the pid and a counter)
-and localhost-only discovery, so test runs on the same machine, or a test's
-leftovers, never talk to each other.
+Every test gets a ROS domain of its own, reserved machine-wide
+(`mfd_msgs_py.domains`), and localhost-only discovery, so test runs on the
+same machine (pytest-xdist workers, two CI runs), or a test's leftovers,
+never talk to each other.
 """
 
 from __future__ import annotations
 
-import itertools
 import os
 import time
 
 import numpy as np
 
-_counter = itertools.count()
+from mfd_msgs_py.domains import reserve_domain_id
+
+_held = []  # reservations of the running test (conftest releases them after it)
 
 
 def fresh_domain_id() -> int:
-    """1..200: Fast DDS maps domain d to UDP ports 7400 + 250 d, valid up to d = 232."""
-    return 1 + (os.getpid() * 7 + next(_counter)) % 200
+    """A domain id no other process on this machine uses, reserved until the test ends."""
+    reservation = reserve_domain_id()
+    _held.append(reservation)
+    return reservation.domain_id
+
+
+def release_domains() -> None:
+    while _held:
+        _held.pop().release()
 
 
 def ros_env(domain_id: int) -> dict:
@@ -36,7 +45,8 @@ class RosHarness:
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         self.context = Context()
-        self.domain_id = fresh_domain_id()
+        self._domain = reserve_domain_id()
+        self.domain_id = self._domain.domain_id
         # no signal handlers: pytest keeps its own Ctrl-C
         rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.executor = SingleThreadedExecutor(context=self.context)
@@ -74,6 +84,7 @@ class RosHarness:
             n.destroy_node()
         self.executor.shutdown()
         rclpy.shutdown(context=self.context)
+        self._domain.release()
 
 
 def assert_records_equal(got, want, atol=1e-9):

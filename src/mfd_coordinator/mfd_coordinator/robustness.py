@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import json
 import os
 import sys
@@ -54,6 +53,7 @@ import numpy as np
 import yaml
 
 from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC, decode_command, decode_state
+from mfd_msgs_py.domains import DomainReservation, reserve_domain_id
 from mfd_sim.command import default_command
 from mfd_sim.messages import dims_of, state_from_msg
 from mfd_sim.metrics import summarise
@@ -165,12 +165,19 @@ def _finish_report(rep: RunReport, net: Network, records: list[StepRecord], base
 
 
 # -- ROS plumbing ---------------------------------------------------------------------
-_domains = itertools.count()
+_domain: list[DomainReservation] = []  # the reservation of the run in progress
 
 
 def pick_domain_id() -> int:
-    """1..200, different for every run of this process (Fast DDS ports stay valid up to 232)."""
-    return 1 + (os.getpid() * 11 + next(_domains)) % 200
+    """A domain id no other process on this machine uses, reserved for this process's next run.
+
+    The runs of this tool follow one another, so reserving the next id gives
+    back the previous one.
+    """
+    while _domain:
+        _domain.pop().release()
+    _domain.append(reserve_domain_id())
+    return _domain[-1].domain_id
 
 
 class _Ros:
