@@ -8,7 +8,7 @@ H      ?= 20   # = mfd_coordinator.problem.DEFAULT_HORIZON, the default of every
 M      ?= 1
 JOBS   ?= 2
 
-.PHONY: setup run experiment suite test bench clean
+.PHONY: setup run experiment suite test test-fast lint bench clean
 
 $(BIN)/.installed: requirements.txt src/*/setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -33,8 +33,15 @@ suite: setup
 bench: setup
 	$(BIN)/mfd-bench --out bench-results
 
-test: setup
+lint: setup
+	$(BIN)/ruff check src tests
+
+test: lint
 	$(BIN)/python -m pytest -q tests
+
+# the model core and the coordinator without ROS, other processes or long runs (under a minute)
+test-fast: lint
+	$(BIN)/python -m pytest -q -m "not ros and not process and not slow" tests
 
 clean:
 	rm -rf $(VENV) $(OUT) build install log

@@ -96,7 +96,8 @@ def assert_records_equal(got, want, atol=1e-9):
                      "in_buffers", "in_queues", "on_chargers"):
             assert abs(getattr(a, name) - getattr(b, name)) <= atol, (a.step, name)
         for name in ("density", "queue", "charging"):
-            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=atol, err_msg=f"{a.step} {name}")
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=atol,
+                                       err_msg=f"{a.step} {name}")
 
 
 def assert_states_equal(a, b, atol=1e-9):

@@ -2,7 +2,11 @@
 
 import csv
 
+import pytest
+
 from mfd_coordinator.bench import _summary, main, run_case
+
+pytestmark = [pytest.mark.slow, pytest.mark.process]  # each case runs in its own process
 
 
 def test_bench_routes_agree_and_csv_has_every_case(tmp_path, capsys):

@@ -28,7 +28,7 @@ from mfd_coordinator.plan import ZERO_FLOW, plan_commands, planned_commands
 from mfd_coordinator.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
 from mfd_coordinator.solvers import LPSolver, SolverSettings
 from mfd_coordinator.state_io import lp_parameters
-from mfd_sim.command import default_command, outflow_share_sum, validate_command
+from mfd_sim.command import outflow_share_sum, validate_command
 from mfd_sim.model import demand_series, sending_flow, shortest_path_next_hop
 from mfd_sim.network import grid_network_dict, load_network, network_from_dict
 from mfd_sim.plant import Plant, empty_state
@@ -541,7 +541,8 @@ def test_plan_commands_always_valid_for_any_nonnegative_plan(seed, zero_frac, ti
         a[rng.random(var.shape) < 0.2] = tiny
         a[rng.random(var.shape) < 0.05] = -1e-9
         values[name] = a
-    par = lp_parameters(net, lay, empty_state(net), rng.exponential(1.0, (H, lay.O, lay.D, lay.G)) * (rng.random() < 0.5), H)
+    forecast = rng.exponential(1.0, (H, lay.O, lay.D, lay.G)) * (rng.random() < 0.5)
+    par = lp_parameters(net, lay, empty_state(net), forecast, H)
     for c in plan_commands(net, lay, values, par, admit_all=bool(seed % 2)):
         validate_command(net, c)
         assert all(np.isfinite(a).all() for a in c.arrays())
@@ -599,7 +600,8 @@ def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, s
     s.queue[...] = q / q.sum(axis=(1, 2), keepdims=True) * (net.queue * rng.random(net.n_regions))[:, None, None]
     rel = rng.exponential(1.0, s.release.shape)
     rel[:, :, 0] = 0.0
-    s.release[...] = rel / rel.sum(axis=(1, 2, 3), keepdims=True) * (net.chargers * rng.random(net.n_regions))[:, None, None, None]
+    on_chargers = net.chargers * rng.random(net.n_regions)
+    s.release[...] = rel / rel.sum(axis=(1, 2, 3), keepdims=True) * on_chargers[:, None, None, None]
     s.buffer[...] = rng.exponential(2.0, s.buffer.shape)
     s.requested = s.vehicles_present()
     s.ev_requested = float(s.n[:, :, 1:].sum() + s.buffer[:, :, 1:].sum() + s.queue.sum() + s.release.sum())

@@ -7,6 +7,8 @@ import pytest
 
 from mfd_msgs_py.domains import FIRST_ID, LAST_ID, reserve_domain_id
 
+pytestmark = pytest.mark.process
+
 
 def test_reservations_in_one_process_differ_and_come_back_when_released(tmp_path):
     a, b = reserve_domain_id(tmp_path), reserve_domain_id(tmp_path)

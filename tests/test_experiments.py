@@ -19,6 +19,8 @@ import yaml
 from mfd_coordinator.experiments import cli, figures, outputs, runs
 from mfd_sim.network import grid_network_dict, load_network, network_from_dict
 
+pytestmark = [pytest.mark.slow, pytest.mark.process]  # whole case studies, in worker processes
+
 SCENARIOS = ["light", "heavy"]
 STRATEGIES = ["proposed", "sp"]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

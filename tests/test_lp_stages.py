@@ -58,7 +58,8 @@ def test_a_connection_is_released_in_the_stage_holding_its_due_step():
 
 
 def _one_region(n0):
-    net = network_from_dict(single_dict(groups=[{"name": "g0", "charging_steps": 0, "share": 1.0}], sampling_time_s=60.0))
+    g0 = [{"name": "g0", "charging_steps": 0, "share": 1.0}]
+    net = network_from_dict(single_dict(groups=g0, sampling_time_s=60.0))
     s = empty_state(net)
     s.n[0, 0, 0] = n0
     return net, s

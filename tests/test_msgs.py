@@ -13,15 +13,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mfd_msgs_py import (
-    MAX_MESSAGE_BYTES,
     COMMAND_TOPIC,
+    MAX_MESSAGE_BYTES,
+    TOPIC_QOS,
     CommandMsg,
     Dims,
     ForecastMsg,
     MessageError,
     MetricsMsg,
     StateMsg,
-    TOPIC_QOS,
     decode,
     decode_command,
     decode_forecast,
@@ -368,6 +368,7 @@ def test_valid_message_with_one_field_replaced_only_raises_message_error(kind, d
 # ---- topics ----
 
 
+@pytest.mark.ros
 def test_qos_profiles_build_for_every_topic():
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
@@ -380,6 +381,7 @@ def test_qos_profiles_build_for_every_topic():
         qos_profile("/mfd/unknown")
 
 
+@pytest.mark.ros
 def test_ros_string_round_trip():
     text = encode(make(CommandMsg), DIMS)
     msg = to_ros(text)
@@ -387,6 +389,7 @@ def test_ros_string_round_trip():
     assert_same(make(CommandMsg), decode_command(from_ros(msg), DIMS))
 
 
+@pytest.mark.process
 def test_encoding_imports_neither_ros_nor_mfd_sim():
     code = (
         "import sys, mfd_msgs_py as m\n"

@@ -18,6 +18,8 @@ import pytest
 
 from ros_harness import fresh_domain_id, ros_env
 
+pytestmark = [pytest.mark.ros, pytest.mark.process]
+
 BIN = Path(sys.executable).parent
 WORKERS = 3
 TIMEOUT_S = 120  # a case that is not refused waits for subscribers and times out: a failure
@@ -38,7 +40,8 @@ def _cases(tmp: Path) -> dict:
         return ("simulator", ["--ros-args", "-p", f"results_path:={res}", *args])
 
     c = {
-        "sim-missing-network": (*sim("-p", f"network_config:={tmp / 'none.yaml'}"), ["none.yaml", "cannot read"], [res]),
+        "sim-missing-network": (*sim("-p", f"network_config:={tmp / 'none.yaml'}"), ["none.yaml", "cannot read"],
+                                [res]),
         "sim-invalid-yaml": (*sim("-p", f"network_config:={tmp / 'bad.yaml'}"), ["bad.yaml", "not valid YAML"], [res]),
         "sim-network-schema": (*sim("-p", f"network_config:={tmp / 'schema.yaml'}"), ["schema.yaml", "regions"], [res]),
         "sim-unknown-scenario": (*sim("-p", "scenario:=rush"), ["scenario", "'rush'"], [res]),
@@ -57,7 +60,8 @@ def _cases(tmp: Path) -> dict:
                           ["bad.yaml", "not valid YAML"], []),
         "coord-params-file": ("coordinator", ["--ros-args", "--params-file", str(tmp / "notros.yaml")],
                               ["cannot start ROS", "notros.yaml"], []),
-        "rec-bag-exists": ("recorder", ["--ros-args", "-p", f"bag_path:={tmp / 'exists'}"], ["'bag_path'", "exists"], []),
+        "rec-bag-exists": ("recorder", ["--ros-args", "-p", f"bag_path:={tmp / 'exists'}"], ["'bag_path'", "exists"],
+                           []),
         "rec-bag-parent": ("recorder", ["--ros-args", "-p", f"bag_path:={tmp / 'a-file' / 'bag'}"],
                            ["'bag_path'", "cannot create"], [tmp / "a-file" / "bag"]),
         "rec-unknown-topic": ("recorder", ["--ros-args", "-p", f"bag_path:={tmp / 'b1'}", "-p", "topics:=[/mfd/stat]"],
@@ -69,10 +73,12 @@ def _cases(tmp: Path) -> dict:
     }
     for name, args, frags in (
         ("suite-network", ["--config", str(tmp / "schema.yaml")], ["schema.yaml"]),
-        ("suite-missing-params-file", ["--params-file", str(tmp / "none.params.yaml")], ["--params-file", "cannot read"]),
+        ("suite-missing-params-file", ["--params-file", str(tmp / "none.params.yaml")],
+         ["--params-file", "cannot read"]),
         ("suite-invalid-params-file", ["--params-file", str(tmp / "bad.yaml")], ["--params-file", "not valid YAML"]),
         ("suite-not-a-params-file", ["--params-file", str(tmp / "notros.yaml")], ["--params-file", "'foo'"]),
-        ("suite-unknown-param", ["--params-file", str(tmp / "unknown.yaml")], ["coordinator", "unknown parameter 'horizn'"]),
+        ("suite-unknown-param", ["--params-file", str(tmp / "unknown.yaml")],
+         ["coordinator", "unknown parameter 'horizn'"]),
         ("suite-child-param", ["--params-file", str(tmp / "h0.yaml")], ["coordinator", "'horizon'", ">= 1"]),
         ("suite-horizon", ["--horizon", "0"], ["--horizon", ">= 1"]),
         ("suite-steps", ["--steps", "-1"], ["--steps", ">= 0"]),
@@ -85,7 +91,8 @@ def _cases(tmp: Path) -> dict:
     # SROS2 enforced without the enclave's keys: the node must not start unprotected
     secure = {"ROS_SECURITY_ENABLE": "true", "ROS_SECURITY_STRATEGY": "Enforce",
               "ROS_SECURITY_KEYSTORE": str(tmp / "no-keystore")}
-    c["sim-security-enforced"] = ("simulator", ["--ros-args", "--enclave", "/mfd/simulator", "-p", f"results_path:={res}"],
+    c["sim-security-enforced"] = ("simulator",
+                                  ["--ros-args", "--enclave", "/mfd/simulator", "-p", f"results_path:={res}"],
                                   ["cannot start ROS", "SECURITY ERROR", "mfd/simulator"], [res], secure)
     c["coord-security-enforced"] = ("coordinator", ["--ros-args", "--enclave", "/mfd/coordinator"],
                                     ["cannot start ROS", "SECURITY ERROR", "mfd/coordinator"], [], secure)

@@ -23,6 +23,9 @@ from mfd_coordinator import robustness as rb
 from mfd_coordinator.coordinator import run_closed_loop
 from mfd_sim.network import load_network
 
+# the fault runs drive the nodes in-process; some start processes too (marked there)
+pytestmark = pytest.mark.ros
+
 H = 5
 # "gracefully": the relative increase of the average total time per vehicle over the fault-free run
 SHORT_FAULT_BOUND_PCT = 25.0  # a few lost or late commands, a coordinator away for 8 steps, 3 failed solves
@@ -96,6 +99,7 @@ def test_commands_delayed_by_up_to_three_steps(setup):
             assert applied < k <= applied + HOLD - 1  # a late command never applies beyond its window
 
 
+@pytest.mark.process
 def test_coordinator_process_killed_and_restarted(setup):
     """SIGKILL mid-run: held commands while the last one's window lasts, then the default, then the new coordinator."""
     rep = rb.run_coordinator_kill(setup, down_steps=7)
@@ -125,6 +129,7 @@ def test_simulator_restarted_from_its_last_published_state(setup):
     assert rep.sources == {"fresh": rep.steps}
 
 
+@pytest.mark.process
 def test_robustness_command_writes_the_table_and_the_json(tmp_path, capsys):
     out = tmp_path / "robustness.json"
     code = rb.main(["--scenarios", "solver-failure,simulator-restart", "--out", str(out)])

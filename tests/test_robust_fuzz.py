@@ -59,6 +59,8 @@ from mfd_sim.plant import Plant
 from mfd_sim.simulator_node import SimulatorNode
 from ros_harness import RosHarness, assert_records_equal, assert_states_equal
 
+pytestmark = pytest.mark.ros
+
 TOTAL = int(os.environ.get("MFD_FUZZ_MESSAGES", "1500"))
 BATCH = 25  # hostile messages per hypothesis example on a topic
 DIRECT_BATCH = 100  # per example, straight into the callbacks
@@ -172,7 +174,9 @@ def dumps(obj) -> str:
 SAFE_CHARS = st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00")  # what DDS carries as it is
 safe_text = st.text(SAFE_CHARS, max_size=40)
 any_text = st.text(max_size=40)  # inside JSON: json.dumps escapes every character (ASCII on the wire)
-json_scalars = st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False, allow_infinity=False) | any_text
+json_scalars = (
+    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False, allow_infinity=False) | any_text
+)
 json_values = st.recursive(json_scalars, lambda c: st.lists(c, max_size=3) | st.dictionaries(any_text, c, max_size=3),
                            max_leaves=6)
 
@@ -182,7 +186,8 @@ def _wrong_type(spec_kind: str, nullable: bool):
     if spec_kind in ("number", "array", "ids"):
         options.append(st.just("7"))
     if spec_kind in ("int",):
-        options += [st.floats(-1e6, 1e6).map(lambda x: float(int(x))), st.just("3"), st.lists(st.integers(0, 5), max_size=2)]
+        options += [st.floats(-1e6, 1e6).map(lambda x: float(int(x))), st.just("3"),
+                    st.lists(st.integers(0, 5), max_size=2)]
     if spec_kind == "number":
         options += [st.just("1.5"), st.lists(st.floats(0, 1), min_size=1, max_size=2)]
     if spec_kind in ("text", "network"):
@@ -319,7 +324,8 @@ def hostile(draw, kind: str, base: dict, step: int | None = None, network: str =
                                        st.just("\ud800\n")))
             return Hostile(cat, name, dumps(obj))
         ids = obj[name]
-        how = draw(st.sampled_from(["unknown", "unknown-text", "long-text", "duplicate", "reversed", "drop", "float", "null"]))
+        how = draw(st.sampled_from(
+            ["unknown", "unknown-text", "long-text", "duplicate", "reversed", "drop", "float", "null"]))
         if how == "unknown":
             ids[draw(st.integers(0, len(ids) - 1))] = draw(st.sampled_from([0, -1, 10, 99, 10**9, 10**20]))
         elif how == "unknown-text":
@@ -417,9 +423,11 @@ class SimRig:
         vandal = self.ros.node("vandal")
         self.pub = vandal.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC))
         self.states = []
-        vandal.create_subscription(String, STATE_TOPIC, lambda m: self.states.append((json.loads(m.data)["step"], m.data)),
+        vandal.create_subscription(String, STATE_TOPIC,
+                                   lambda m: self.states.append((json.loads(m.data)["step"], m.data)),
                                    qos_profile(STATE_TOPIC))
-        assert self.ros.spin_until(lambda: self.pub.get_subscription_count() == 1 and self.sim._phase == "waiting", SPIN_S)
+        assert self.ros.spin_until(
+            lambda: self.pub.get_subscription_count() == 1 and self.sim._phase == "waiting", SPIN_S)
         self.ref = Plant(net, net.scenario())
         self.rng = np.random.default_rng(0)
         # a command held for the whole test: what the simulator must keep whatever arrives
@@ -446,7 +454,8 @@ class SimRig:
 
     def snapshot(self):
         s = self.sim.session
-        return (s.step, s.plant.state.copy(), [(id(h), h.msg.valid_from_step, h.msg.valid_until_step) for h in s.commands._held],
+        held = [(id(h), h.msg.valid_from_step, h.msg.valid_until_step) for h in s.commands._held]
+        return (s.step, s.plant.state.copy(), held,
                 len(s.records), self.sim._phase, self.sim.timeouts, len(self.states))
 
     def assert_unchanged(self, snap):
@@ -472,7 +481,7 @@ def _send_all(rig, node, messages, send, counter, prefix, name):
     for cat, field, text in messages:
         before, lines = counter(), len(rig.log.lines)
         send(text)
-        assert rig.ros.spin_until(lambda: counter() == before + 1, SPIN_S), (cat, field, text[:300])
+        assert rig.ros.spin_until(lambda before=before: counter() == before + 1, SPIN_S), (cat, field, text[:300])
         new = rig.log.lines[lines:]
         assert len(new) == 1, new
         assert_clear_refusal(new[0], prefix, field)
@@ -500,7 +509,8 @@ def test_simulator_callback_refuses_hostile_commands(sim_rig, data):
     rig = sim_rig
     base = rig.base()
     k = rig.sim.session.step
-    msgs = data.draw(st.lists(hostile("command", base, k, rig.dims.network), min_size=DIRECT_BATCH, max_size=DIRECT_BATCH))
+    msgs = data.draw(st.lists(hostile("command", base, k, rig.dims.network),
+                              min_size=DIRECT_BATCH, max_size=DIRECT_BATCH))
     text = json.dumps(base)
     inside = text.index('"network": "') + len('"network": "') + 3  # within the network name
     # a raw lone surrogate and a raw NUL (DDS can carry neither): a foreign name, a control character in JSON
@@ -575,7 +585,8 @@ class CoordRig:
         vandal = self.ros.node("vandal")
         self.pubs = {t: vandal.create_publisher(String, t, qos_profile(t)) for t in (STATE_TOPIC, FORECAST_TOPIC)}
         self.commands = []
-        vandal.create_subscription(String, COMMAND_TOPIC, lambda m: self.commands.append(m.data), qos_profile(COMMAND_TOPIC))
+        vandal.create_subscription(String, COMMAND_TOPIC, lambda m: self.commands.append(m.data),
+                                   qos_profile(COMMAND_TOPIC))
         assert self.ros.spin_until(lambda: all(p.get_subscription_count() == 1 for p in self.pubs.values()), SPIN_S)
         self.plant = Plant(net, self.sc)
         self.ref = Coordinator(net, horizon=H)
@@ -583,10 +594,11 @@ class CoordRig:
 
     def texts(self):
         k = self.plant.state.step
-        return state_text(self.net, self.plant.state, self.dims), forecast_text(k, demand_series(self.net, self.sc, k, H), self.dims)
+        forecast = forecast_text(k, demand_series(self.net, self.sc, k, H), self.dims)
+        return state_text(self.net, self.plant.state, self.dims), forecast
 
     def answer(self):
-        """A valid forecast and state: the command sent is the reference coordinator's, exactly; the plant steps on it."""
+        """A valid forecast and state: the command sent is the reference coordinator's, exactly; the plant steps."""
         state, forecast = self.texts()
         k = self.plant.state.step
         n = len(self.commands)
@@ -636,7 +648,8 @@ def test_coordinator_refuses_hostile_states_and_forecasts_over_dds(coord_rig, da
     for topic, kind, (cat, field, text) in msgs:
         before, lines = rig.coord.rejected, len(rig.log.lines)
         rig.pubs[topic].publish(rig.String(data=text))
-        assert rig.ros.spin_until(lambda: rig.coord.rejected == before + 1, SPIN_S), (kind, cat, field, text[:300])
+        delivered = rig.ros.spin_until(lambda before=before: rig.coord.rejected == before + 1, SPIN_S)
+        assert delivered, (kind, cat, field, text[:300])
         new = rig.log.lines[lines:]
         assert len(new) == 1, new
         assert_clear_refusal(new[0], f"{kind} rejected: ", field)
@@ -703,6 +716,8 @@ def test_the_fuzz_reached_its_size():
     for c in COUNTS.values():
         for k, v in c.items():
             cats[k.split(":")[-1]] += v
-    for cat in ("json", "schema", "missing", "extra", "type", "value", "shape", "ids", "int", "past", "window", "semantic"):
+    categories = ("json", "schema", "missing", "extra", "type", "value", "shape", "ids", "int", "past", "window",
+                  "semantic")
+    for cat in categories:
         assert cats[cat] > 0, cat
     assert any(k.startswith("big-") for k in cats)

@@ -9,18 +9,22 @@ import pytest
 
 from ros_harness import fresh_domain_id
 
+pytestmark = [pytest.mark.ros, pytest.mark.process, pytest.mark.slow]
+
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGES = ("mfd_msgs_py", "mfd_sim", "mfd_coordinator")
 SUITE_EXECUTABLES = {
     "mfd_sim": {"simulator", "mfd-simulator"},
-    "mfd_coordinator": {"coordinator", "mfd-coordinator", "recorder", "mfd-recorder", "replay", "mfd-replay", "mfd-suite"},
+    "mfd_coordinator": {"coordinator", "mfd-coordinator", "recorder", "mfd-recorder", "replay", "mfd-replay",
+                        "mfd-suite"},
 }
 
 
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
     ws = tmp_path_factory.mktemp("ws")
-    shutil.copytree(SRC, ws / "src", ignore=shutil.ignore_patterns("*.egg-info", "__pycache__", "build", "install", "log"))
+    ignore = shutil.ignore_patterns("*.egg-info", "__pycache__", "build", "install", "log")
+    shutil.copytree(SRC, ws / "src", ignore=ignore)
     colcon = Path(sys.executable).parent / "colcon"
     p = subprocess.run([str(colcon), "build", "--event-handlers", "console_cohesion+"], cwd=ws,
                        capture_output=True, text=True, timeout=300)
@@ -45,7 +49,8 @@ def test_colcon_installs_the_packages_executables_and_data(workspace):
     assert (workspace / "install/mfd_sim/share/mfd_sim/config/manhattan16.yaml").exists()
     # the workspace's code is what runs, not the checkout's, and the ament index finds the packages
     p = _in_ws(workspace, "python -c 'import mfd_sim, mfd_coordinator; print(mfd_sim.__file__); "
-                          "from ament_index_python.packages import get_package_prefix as g; print(g(\"mfd_coordinator\"))'")
+                          "from ament_index_python.packages import get_package_prefix as g; "
+                          "print(g(\"mfd_coordinator\"))'")
     assert p.returncode == 0, p.stderr
     module, prefix = p.stdout.split()
     assert module.startswith(str(workspace / "install")) and prefix == str(workspace / "install" / "mfd_coordinator")

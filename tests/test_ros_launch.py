@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = [pytest.mark.ros, pytest.mark.process]
+
 LAUNCH_FILE = Path(__file__).resolve().parents[1] / "src/mfd_coordinator/launch/mfd_suite.launch.py"
 
 

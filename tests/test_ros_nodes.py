@@ -14,12 +14,20 @@ from mfd_coordinator.coordinator import Coordinator, run_closed_loop
 from mfd_coordinator.coordinator_node import CoordinatorNode
 from mfd_coordinator.recorder_node import RecorderNode
 from mfd_msgs_py import (
-    COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, decode_command, qos_profile, start_gate,
+    COMMAND_TOPIC,
+    FORECAST_TOPIC,
+    METRICS_TOPIC,
+    STATE_TOPIC,
+    decode_command,
+    qos_profile,
+    start_gate,
 )
 from mfd_sim.messages import dims_of, state_from_msg
 from mfd_sim.network import load_network
 from mfd_sim.simulator_node import SimulatorNode
 from ros_harness import RosHarness, assert_records_equal, assert_states_equal
+
+pytestmark = pytest.mark.ros
 
 NET = load_network()
 DIMS = dims_of(NET)

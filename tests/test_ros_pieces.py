@@ -10,7 +10,15 @@ import pytest
 from mfd_coordinator.bag import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
 from mfd_coordinator.command_service import CommandService, status_text
 from mfd_coordinator.coordinator import Coordinator, StepStatus, run_closed_loop
-from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC, TOPIC_QOS, MessageError, decode_command, decode_forecast, decode_state
+from mfd_msgs_py import (
+    COMMAND_TOPIC,
+    STATE_TOPIC,
+    TOPIC_QOS,
+    MessageError,
+    decode_command,
+    decode_forecast,
+    decode_state,
+)
 from mfd_msgs_py.ros_node import Param, ParamError, coerce, help_text
 from mfd_sim.command import default_command
 from mfd_sim.command_holder import CommandHolder
@@ -19,6 +27,8 @@ from mfd_sim.model import demand_series
 from mfd_sim.network import load_network
 from mfd_sim.session import SimSession
 from ros_harness import assert_records_equal, assert_states_equal
+
+pytestmark = pytest.mark.ros
 
 NET = load_network()
 DIMS = dims_of(NET)
@@ -78,7 +88,8 @@ def test_session_forecast_noise_is_seeded_and_off_by_default():
     sc = NET.scenario()
     exact = decode_forecast(SimSession(NET, sc, forecast_steps=7).forecast_text(), DIMS).demand
     np.testing.assert_array_equal(exact, demand_series(NET, sc, 0, 7))
-    noisy = [decode_forecast(SimSession(NET, sc, forecast_steps=7, forecast_noise=0.2, seed=s).forecast_text(), DIMS).demand
+    noisy = [decode_forecast(SimSession(NET, sc, forecast_steps=7, forecast_noise=0.2, seed=s).forecast_text(),
+                             DIMS).demand
              for s in (1, 1, 2)]
     np.testing.assert_array_equal(noisy[0], noisy[1])
     assert not np.array_equal(noisy[0], noisy[2]) and not np.array_equal(noisy[0], exact)

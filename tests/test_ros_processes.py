@@ -16,6 +16,8 @@ from mfd_sim.messages import dims_of
 from mfd_sim.network import load_network
 from ros_harness import fresh_domain_id, ros_env
 
+pytestmark = [pytest.mark.ros, pytest.mark.process]
+
 NET = load_network()
 H, N = 5, 6
 PY = sys.executable

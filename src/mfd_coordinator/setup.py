@@ -17,7 +17,10 @@ setup(
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
     maintainer_email="maintainers@mfd-coordinator.org",
-    description="Convex optimal-control coordinator (LP, rolling horizon) for regional traffic with EV charging, and its ROS 2 node.",
+    description=(
+        "Convex optimal-control coordinator (LP, rolling horizon) for regional traffic with EV charging, "
+        "and its ROS 2 node."
+    ),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [

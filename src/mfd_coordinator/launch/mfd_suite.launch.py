@@ -8,12 +8,13 @@ launch down; launch then sends SIGINT to the others and the recorder
 finalises its bag.  The pip install's `mfd-suite` does the same without launch.
 """
 
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from launch import LaunchDescription
 from mfd_msgs_py import start_gate
 
 

@@ -263,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="bench-results", help="folder for bench.csv")
     ap.add_argument("--horizon", type=int, default=60, help="horizon of the route comparison (default 60)")
     ap.add_argument("--routes", default="highs,highs-ipm,clarabel,cvxpy-highs,cvxpy-clarabel")
-    ap.add_argument("--reps", type=int, default=3, help="re-solves per case after the first solve, on consecutive MPC states (their median is reported)")
+    ap.add_argument("--reps", type=int, default=3,
+                    help="re-solves per case after the first solve, on consecutive MPC states (median reported)")
     ap.add_argument("--time-limit", type=float, default=120.0, help="solver time limit per solve, s")
     ap.add_argument("--wall-limit", type=float, default=900.0, help="wall-clock limit per case, s")
     ap.add_argument("--scaling", default="4x4:30,4x4:60,4x4:120,8x8:60,12x12:60",

@@ -121,11 +121,13 @@ class CommandService:
         if self._last is not None and k == self._last[0]:
             return self._last[1]
         if self._last is not None and k < self._last[0]:
-            self.log("info", f"state step went back from {self._last[0]} to {k}: simulator restarted, fresh coordinator")
+            self.log("info", f"state step went back from {self._last[0]} to {k}: simulator restarted, "
+                     "fresh coordinator")
             self.coord = self._make()
         if forecast is not None and forecast.shape[0] < self.coord.horizon and not self._short_forecast_warned:
             self._short_forecast_warned = True
-            self.log("warning", f"forecast covers {forecast.shape[0]} steps < horizon {self.coord.horizon}: padded with zero demand")
+            self.log("warning", f"forecast covers {forecast.shape[0]} steps < horizon {self.coord.horizon}: "
+                     "padded with zero demand")
         cmd, status, objective, solve_time = None, "", None, 0.0
         if forecast is not None:
             try:

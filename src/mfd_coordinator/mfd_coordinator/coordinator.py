@@ -92,8 +92,8 @@ class Coordinator:
         """Solve from `state`; returns the new plan (None on failure) and the status."""
         values = lp_parameters(self.net, self.cpb.layout, state, forecast, self.horizon)
         res = self.lp.solve(values, self._time_limit(state.step))
-        st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations, res.objective,
-                        res.method)
+        st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations,
+                        res.objective, res.method)
         if not res.ok:
             return None, st
         # a plan has commands for its one-step stages; the longer ones only look ahead
@@ -241,7 +241,8 @@ def run_open_loop(
     solve's status on the first step and None after it.
     """
     H = horizon or net.max_steps
-    coord = Coordinator(net, solver=solver, problem=ProblemSettings(horizon=H, strategy=strategy, fulfilment=fulfilment))
+    problem = ProblemSettings(horizon=H, strategy=strategy, fulfilment=fulfilment)
+    coord = Coordinator(net, solver=solver, problem=problem)
     coord.control_period = H + 1
     plant = Plant(net, scenario)
     forecast = demand_series(net, scenario, 0, H)

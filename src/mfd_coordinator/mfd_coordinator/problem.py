@@ -53,7 +53,8 @@ def stage_lengths(horizon: int, fine_steps: int | None, coarse_step: int) -> tup
     if fine_steps is None or fine_steps >= horizon or coarse_step == 1:
         return (1,) * horizon
     rest = horizon - fine_steps
-    return (1,) * fine_steps + (coarse_step,) * (rest // coarse_step) + ((rest % coarse_step,) if rest % coarse_step else ())
+    tail = (rest % coarse_step,) if rest % coarse_step else ()
+    return (1,) * fine_steps + (coarse_step,) * (rest // coarse_step) + tail
 
 
 @dataclass(frozen=True)
@@ -273,7 +274,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     ODG = O * D * G
     ts = net.ts_h
     L = net.length_km
-    src, dst = net.edges[:, 0], net.edges[:, 1]
+    dst = net.edges[:, 1]
     reg_of_layer = np.repeat(np.arange(R), D * G)
     taus = net.charging_steps[lay.ev_group]
 
@@ -353,7 +354,8 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         # entry capacity of an origin (same law)
         adm @ T(lay.buffer_origin) <= dt * b_ts[net.origins][None, :],
         adm @ T(lay.buffer_origin)
-        <= dt * fall[net.origins][None, :] - cp.multiply(n_hat[:, net.origins], dt * (fall / jam)[net.origins][None, :]),
+        <= dt * fall[net.origins][None, :]
+        - cp.multiply(n_hat[:, net.origins], dt * (fall / jam)[net.origins][None, :]),
         # pre-entry buffers
         buf == buf_at + p["demand"] - adm,
         # regional vehicle balance (eq. density_dyna, in vehicles)

@@ -43,7 +43,9 @@ class RecorderNode(Node):
         path = p.bag_path or time.strftime("mfd_bag_%Y%m%d_%H%M%S")
         unknown = [t for t in p.topics if t not in TOPIC_QOS]
         if unknown:
-            raise ValueError(f"parameter 'topics': {unknown[0]!r} is not a suite topic ({', '.join(sorted(TOPIC_QOS))})")
+            raise ValueError(
+                f"parameter 'topics': {unknown[0]!r} is not a suite topic ({', '.join(sorted(TOPIC_QOS))})"
+            )
         if not p.topics:
             raise ValueError("parameter 'topics': empty, nothing to record")
         try:
@@ -54,7 +56,8 @@ class RecorderNode(Node):
             raise ValueError(f"parameter 'bag_path': cannot create {path!r}: {err.strerror or err}") from None
         for topic in p.topics:
             self.create_subscription(
-                String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info), qos_profile(topic, "recorder"),
+                String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info),
+                qos_profile(topic, "recorder"),
                 raw=True,
             )
         self.get_logger().info(f"recording {', '.join(p.topics)} into {Path(path).resolve()}")

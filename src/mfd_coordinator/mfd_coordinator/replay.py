@@ -34,9 +34,11 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("bag")
     play.add_argument("--rate", type=float, default=1.0, help="speed-up of the recorded timing; 0: as fast as possible")
     play.add_argument("--topics", nargs="+", default=None, help=f"topics to play (default: all of {sorted(TOPIC_QOS)})")
-    play.add_argument("--wait-subscribers", type=int, default=0, metavar="N", help="first wait until N subscribers match every topic")
+    play.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                      help="first wait until N subscribers match every topic")
     play.add_argument("--wait-timeout", type=float, default=10.0, metavar="S")
-    for name, text in (("metrics", "recompute the run's metrics"), ("coordinator", "re-run the coordinator, compare commands")):
+    commands = (("metrics", "recompute the run's metrics"), ("coordinator", "re-run the coordinator, compare commands"))
+    for name, text in commands:
         p = sub.add_parser(name, help=text)
         p.add_argument("bag")
         p.add_argument("--config", help="network YAML the run used (default: packaged manhattan16.yaml)")

@@ -134,7 +134,8 @@ class RunReport:
     conservation_max_rel_error: float = float("nan")
     steps_consecutive: bool = False  # the records cover steps 0..n-1, each once
     crashes: list = field(default_factory=list)
-    sources: dict = field(default_factory=dict)  # fresh / held / default (ROS) or solve / plan / fallback-plan / default
+    # fresh / held / default (ROS) or solve / plan / fallback-plan / default
+    sources: dict = field(default_factory=dict)
     fallback_as_documented: bool = False
     fallback_detail: str = ""
     per_step: list = field(default_factory=list)  # [step, source, valid_from_step of the applied command or None]
@@ -354,7 +355,7 @@ class CommandRelay:
             self.pending.remove(item)
             before = (trace.accepted, sim.rejected)
             self.pub.publish(self._String(data=item[2]))
-            if not ros.spin_until(lambda: (trace.accepted, sim.rejected) != before, 10.0):
+            if not ros.spin_until(lambda before=before: (trace.accepted, sim.rejected) != before, 10.0):
                 raise RuntimeError(f"delayed command for step {item[1]} was not delivered")
         while self.inbox:
             text = self.inbox.popleft()
@@ -423,7 +424,9 @@ def run_relay_scenario(setup: Setup, name: str, fate: Callable[[int], int | None
             diff = [(got, exp) for got, exp in zip(trace.steps, want) if got != exp]
             rep.fallback_detail = f"{len(diff)} steps differ, first (got, expected): {diff[:3]}"
         else:
-            rep.fallback_detail = "fresh when the step's command arrived, else the latest command still valid, else default"
+            rep.fallback_detail = (
+                "fresh when the step's command arrived, else the latest command still valid, else default"
+            )
         rep.sources = _sources(trace)
         rep.per_step = [list(t) for t in trace.steps]
         records = sim.session.records
@@ -499,7 +502,8 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
                 state.update(phase="down", killed_step=k)
             elif state["phase"] == "down":
                 if k >= state["killed_step"] + down_steps:
-                    children.append(Child("coordinator", _coordinator_argv(setup.net_path, setup.horizon), env, quiet=True))
+                    argv = _coordinator_argv(setup.net_path, setup.horizon)
+                    children.append(Child("coordinator", argv, env, quiet=True))
                     rep.faults["coordinator_restarts"] += 1
                     state["phase"] = "joining"
                 elif sim._deadline > 0:
@@ -709,7 +713,8 @@ def run_solver_failure(setup: Setup, mode: str, start: int | None = None, count:
         rep.fallback_as_documented = ok and fail.failed == count
         rep.fallback_detail = (
             f"steps {start}..{start + count - 1} failed: previous plan shifted one step for "
-            f"{rep.sources.get('fallback-plan', 0)} steps, then the default command for {rep.sources.get('default', 0)}; "
+            f"{rep.sources.get('fallback-plan', 0)} steps, "
+            f"then the default command for {rep.sources.get('default', 0)}; "
             "solves optimal again after" if ok else f"differs: {bad[:3]}")
     except Exception as err:  # noqa: BLE001
         rep.crashes.append(f"{type(err).__name__}: {err}")
@@ -812,8 +817,9 @@ def markdown(report: dict) -> str:
             f"{'yes' if rep.fallback_as_documented else 'NO'} | {rep.degradation_pct['avg_total_min']:+.2f} % | "
             f"{rep.degradation_pct['total_time_spent_veh_h']:+.2f} % |")
     nc = report["no_control"]
+    nc_served = nc["vehicles_requested"] - nc["vehicles_exited"] <= 1e-6 * nc["vehicles_requested"]
     lines.append(f"| *no control (default command every step)* | | | {nc['steps']} | "
-                 f"{'yes' if nc['vehicles_requested'] - nc['vehicles_exited'] <= 1e-6 * nc['vehicles_requested'] else 'NO'}"
+                 f"{'yes' if nc_served else 'NO'}"
                  f" | | | | {nc['degradation_pct']['avg_total_min']:+.2f} % | "
                  f"{nc['degradation_pct']['total_time_spent_veh_h']:+.2f} % |")
     return "\n".join(lines)
@@ -823,11 +829,13 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description="Closed-loop fault scenarios on a small network "
                                  "(docs/robustness.md); prints the table and writes the figures as JSON.")
     ap.add_argument("--grid", type=int, default=3, help="grid size N: an N x N network (default 3)")
-    ap.add_argument("--mean", type=float, default=3300.0, help="mean demand over the 20-minute peak, veh/h (default 3300)")
+    ap.add_argument("--mean", type=float, default=3300.0,
+                    help="mean demand over the 20-minute peak, veh/h (default 3300)")
     ap.add_argument("--horizon", type=int, default=5, help="prediction horizon in steps (default 5)")
     ap.add_argument("--seeds", type=int, default=1, help="seeds of the random drop / delay runs (default 1)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated subset of {','.join(SCENARIOS)}")
-    ap.add_argument("--out", default="results/robustness.json", help="JSON file to write (default results/robustness.json)")
+    ap.add_argument("--out", default="results/robustness.json",
+                    help="JSON file to write (default results/robustness.json)")
     ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: one derived from the process id)")
     ap.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
     return ap

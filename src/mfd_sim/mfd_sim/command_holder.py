@@ -43,7 +43,8 @@ class CommandHolder:
         if msg.valid_until_step < self._now:
             raise MessageError(
                 "valid_until_step",
-                f"command expired: valid for steps {msg.valid_from_step}..{msg.valid_until_step}, the plant is at step {self._now}",
+                f"command expired: valid for steps {msg.valid_from_step}..{msg.valid_until_step}, "
+                f"the plant is at step {self._now}",
             )
         cmd = command_from_msg(msg)
         validate_command(self.net, cmd)

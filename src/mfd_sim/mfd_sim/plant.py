@@ -32,9 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .command import PlantCommand, clamped_command, default_command, validate_command
-from .model import edge_capacity, entry_capacity, region_density, sending_flow
+from .model import demand_at, edge_capacity, entry_capacity, region_density, sending_flow
 from .network import Network, Scenario
-from .model import demand_at
 
 CONSERVATION_RTOL = 1e-9
 NEG_TOL = 1e-9

@@ -16,8 +16,8 @@ import numpy as np
 from mfd_msgs_py import encode_metrics
 
 from .command_holder import CommandHolder
-from .metrics import RunMetrics, summarise
 from .messages import dims_of, forecast_text, state_text
+from .metrics import RunMetrics, summarise
 from .model import demand_series
 from .network import Network, Scenario
 from .plant import InvariantViolation, Plant, StepRecord

@@ -102,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="mpc: rolling horizon (default); open-loop: one solve over the whole run; mpc-lp / "
                     "open-loop-lp: the same on the LP's own model instead of the plant (its own prediction)")
     ap.add_argument("--horizon", type=_positive_int, metavar="H",
-                    help=f"prediction horizon in steps (default: {DEFAULT_HORIZON} for mpc, the run length for open-loop)")
+                    help=f"prediction horizon in steps (default: {DEFAULT_HORIZON} for mpc, the run length for "
+                    "open-loop)")
     ap.add_argument("--control-period", type=_positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
                     help="mpc: re-solve every M steps, executing the plan in between "
                     f"(default: {DEFAULT_CONTROL_PERIOD})")
@@ -164,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     seed_everything(args.seed)
     horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
     specs = [
-        RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps, args.seed,
-                args.execution, args.fine_steps, args.coarse_step, args.warm_iterations)
+        RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps,
+                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations)
         for sc in scenarios
         for st in args.strategies
     ]
@@ -276,8 +277,10 @@ def compare_rows(table: list[dict], recomputed: list[dict], rtol: float = 1e-9, 
 
 
 def report_main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="mfd-report",
-                                 description="Recompute the metrics table of an mfd-experiment output from its saved trajectories.")
+    ap = argparse.ArgumentParser(
+        prog="mfd-report",
+        description="Recompute the metrics table of an mfd-experiment output from its saved trajectories.",
+    )
     ap.add_argument("dir", help="the --out directory of mfd-experiment")
     ap.add_argument("--check", action="store_true", help="compare with DIR/metrics.csv; exit 1 on a difference")
     ap.add_argument("--figures", action="store_true", help="redraw the figures in DIR from the trajectories")
@@ -293,7 +296,8 @@ def report_main(argv: list[str] | None = None) -> int:
         problems = compare_rows(read_metrics_csv(out / "metrics.csv"), rows)
         for p in problems:
             print(f"mismatch: {p}", file=sys.stderr)
-        print("check: " + ("OK, metrics.csv equals the recomputed metrics" if not problems else f"{len(problems)} mismatches"))
+        verdict = f"{len(problems)} mismatches" if problems else "OK, metrics.csv equals the recomputed metrics"
+        print(f"check: {verdict}")
         status = 1 if problems else 0
     if args.figures:
         try:

@@ -231,7 +231,8 @@ def stations_figure(path: Path, runs: dict, scenarios: list[str], strategies: li
         fig.colorbar(ims[0], ax=axes[:, 0], aspect=12 + 8 * len(rows), fraction=0.05).set_label(
             "occupancy rate C / C̄ [-]")
     if ims[1] is not None:
-        fig.colorbar(ims[1], ax=axes[:, 1], aspect=12 + 8 * len(rows), fraction=0.05).set_label(f"queued EVs [veh]  (queue capacity Q̄ = {qmax:g})")
+        bar = fig.colorbar(ims[1], ax=axes[:, 1], aspect=12 + 8 * len(rows), fraction=0.05)
+        bar.set_label(f"queued EVs [veh]  (queue capacity Q̄ = {qmax:g})")
     fig.suptitle(f"Charging stations, {_scenario_title(net, sc) if sc else 'no run'}{note}"
                  " (grey: run already over)")
     return _save(fig, path)

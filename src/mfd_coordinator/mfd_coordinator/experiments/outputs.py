@@ -275,7 +275,8 @@ def markdown_table(rows: list[dict]) -> str:
     lines = [head, "|" + "|".join(["---"] * 12) + "|"]
     for r in rows:
         if r.get("error"):
-            lines.append(f"| {r['scenario']} | {r['strategy']} | failed: {r['error'].splitlines()[0][:60]} |" + " – |" * 9)
+            reason = r["error"].splitlines()[0][:60]
+            lines.append(f"| {r['scenario']} | {r['strategy']} | failed: {reason} |" + " – |" * 9)
             continue
         served = f"{_fmt(r['vehicles_exited'], 0)} / {_fmt(r['vehicles_requested'], 0)}"
         if not r.get("all_exited"):
@@ -283,7 +284,8 @@ def markdown_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['scenario']} | {r['strategy']} | {served} | {_fmt(r['avg_travel_min'], 2)} "
             f"| {_fmt(r['avg_waiting_min'], 2)} | **{_fmt(r['avg_total_min'], 2)}** | {_fmt(r['avg_charging_min'], 2)} "
-            f"| {_fmt(r['total_time_spent_veh_h'], 1)} | {_fmt(r['max_buffer_veh'], 1)} | {_fmt(r['max_queue_veh'], 1)} "
+            f"| {_fmt(r['total_time_spent_veh_h'], 1)} | {_fmt(r['max_buffer_veh'], 1)} "
+            f"| {_fmt(r['max_queue_veh'], 1)} "
             f"| {_fmt(r['solve_time_median_s'], 3)} / {_fmt(r['solve_time_max_s'], 3)} "
             f"| {r['solver_failures']} / {r['solves']} |"
         )
