@@ -290,13 +290,20 @@ def test_a_solve_with_no_plan_to_fall_back_on_gets_a_sampling_interval(route):
 def test_solver_exception_and_nan_solution_never_reach_the_plant(monkeypatch):
     net = grid2(groups=EVS, mean=3000.0)
     coord = Coordinator(net, "proposed", 4)
-    real = LPSolver.solve
+    real, real_highs = LPSolver.solve, LPSolver._solve_highs
     calls = [0]
+
+    def broken_highs(self, *args, **kwargs):
+        raise RuntimeError("HiGHS failed")
 
     def flaky(self, values, *args, **kwargs):
         calls[0] += 1
-        if calls[0] == 2:  # an exception inside the solver call (no parameter values)
-            return real(self, None, *args, **kwargs)
+        if calls[0] == 2:  # an exception inside the solver call
+            monkeypatch.setattr(LPSolver, "_solve_highs", broken_highs)
+            try:
+                return real(self, values, *args, **kwargs)
+            finally:
+                monkeypatch.setattr(LPSolver, "_solve_highs", real_highs)
         res = real(self, values, *args, **kwargs)
         if calls[0] == 3 and res.ok:  # "optimal" but NaN in the values
             res.values = {k: np.full_like(v, np.nan) for k, v in res.values.items()}
@@ -305,8 +312,22 @@ def test_solver_exception_and_nan_solution_never_reach_the_plant(monkeypatch):
     monkeypatch.setattr(LPSolver, "solve", flaky)
     log = drive(net, coord, 5)
     assert [st.source for st, _, _ in log] == ["solve", "fallback-plan", "fallback-plan", "solve", "solve"]
-    assert log[1][0].solver_status.startswith("error: AttributeError")
+    assert log[1][0].solver_status == "error: RuntimeError: HiGHS failed"
     assert log[2][0].solver_status.startswith("bad plan")
+
+
+def test_a_programming_error_in_a_solve_is_raised_not_fallen_back_on(monkeypatch):
+    # a TypeError in our own code is a bug to see, not a solver status to fall back on
+    net = grid2(groups=EVS, mean=3000.0)
+    coord = Coordinator(net, "proposed", 4)
+
+    def typo(self, *args, **kwargs):
+        return None + 1
+
+    monkeypatch.setattr(LPSolver, "_solve_highs", typo)
+    plant = Plant(net, net.scenario("s"))
+    with pytest.raises(TypeError):
+        coord.command(plant.state, demand_series(net, net.scenario("s"), 0, 4))
 
 
 def test_infeasible_hard_problem_in_closed_loop_falls_back_to_default():

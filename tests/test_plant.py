@@ -738,3 +738,22 @@ def test_run_plant_max_steps_and_callback():
     seen = []
     records, m, plant = run_plant(net, net.scenario("light"), max_steps=5, on_step=seen.append)
     assert len(records) == 5 and seen == records and plant.state.step == 5
+
+
+def test_a_run_is_over_when_demand_has_ended_and_everyone_has_exited():
+    from mfd_sim.runner import everyone_exited, run_is_over
+
+    # within 1e-6 of the demand counts as none left (solver float dust), more does not
+    assert everyone_exited(0.0, 0.0) and everyone_exited(0.01, 10_000.0) and not everyone_exited(0.011, 10_000.0)
+    assert everyone_exited(1e-6, 0.5) and not everyone_exited(2e-6, 0.5)  # at least one vehicle's 1e-6
+    net = network_from_dict(single_dict())
+    sc = net.scenario("s")  # demand over at 120 min
+    state = empty_state(net)
+    state.step = int(120 * 60 / net.sampling_time_s) - 1
+    assert not run_is_over(net, sc, state)  # empty, but demand still to come
+    state.step += 1
+    assert run_is_over(net, sc, state)
+    state.n[0, 0, 0], state.requested = 1.0, 1.0
+    assert not run_is_over(net, sc, state)
+    state.step = net.max_steps  # max_run_min ends it regardless
+    assert run_is_over(net, sc, state)

@@ -5,7 +5,7 @@ step.  Every `control_period` steps (or when it has no usable plan) it
 re-solves the LP from the measured state and returns the plan's first
 command; in between it returns the next command of the current plan.
 
-Solver failure (infeasible, numerical trouble, time limit, exception) never
+Solver failure (infeasible, numerical trouble, time limit, a solver error) never
 raises: the coordinator keeps the previous plan and returns its next step
 ("previous plan shifted one step") while that plan lasts, then the plant's
 default command.  `Coordinator.last_status` tells the caller which happened.

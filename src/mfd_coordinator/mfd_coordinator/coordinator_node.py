@@ -20,7 +20,7 @@ from mfd_sim.network import load_network
 
 from .command_service import CommandService
 from .coordinator import Coordinator
-from .problem import DEFAULT_HORIZON
+from .problem import DEFAULT_HORIZON, STRATEGIES
 from .solvers import ROUTES, SolverSettings
 
 PROG = "coordinator"
@@ -28,7 +28,6 @@ DESCRIPTION = (
     "Rolling-horizon LP coordinator as a ROS 2 node: reads /mfd/state and /mfd/forecast, "
     "publishes admission, routing and charging commands on /mfd/command."
 )
-STRATEGIES = ("proposed", "wdm", "nc", "sp")
 PARAMS = (
     Param("network_config", "", "network YAML file (the simulator's); empty: the packaged Manhattan grid"),
     Param("strategy", "proposed", "control strategy (MODEL.md section 5)", STRATEGIES),

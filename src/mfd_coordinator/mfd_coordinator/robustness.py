@@ -60,7 +60,7 @@ from mfd_sim.metrics import summarise
 from mfd_sim.model import demand_series
 from mfd_sim.network import Network, grid_network_dict, load_network
 from mfd_sim.plant import Plant, StepRecord
-from mfd_sim.runner import run_is_over, run_plant
+from mfd_sim.runner import everyone_exited, run_is_over, run_plant
 
 from .coordinator import Coordinator, run_closed_loop
 
@@ -157,7 +157,7 @@ def _finish_report(rep: RunReport, net: Network, records: list[StepRecord], base
     rep.steps_consecutive = [r.step for r in records] == list(range(len(records)))
     rep.trajectory_equals_fault_free = len(records) == len(baseline.records) and all(
         _records_equal(a, b) for a, b in zip(records, baseline.records))
-    rep.all_exited = bool(records) and m.vehicles_requested - m.vehicles_exited <= 1e-6 * max(1.0, m.vehicles_requested)
+    rep.all_exited = bool(records) and everyone_exited(m.vehicles_requested - m.vehicles_exited, m.vehicles_requested)
     bm = baseline.metrics.as_dict()
     rep.degradation_pct = {k: _pct(rep.metrics[k], bm[k]) for k in METRIC_KEYS}
     rep.degradation_pct["steps"] = _pct(rep.steps, bm["steps"])
@@ -817,7 +817,7 @@ def markdown(report: dict) -> str:
             f"{'yes' if rep.fallback_as_documented else 'NO'} | {rep.degradation_pct['avg_total_min']:+.2f} % | "
             f"{rep.degradation_pct['total_time_spent_veh_h']:+.2f} % |")
     nc = report["no_control"]
-    nc_served = nc["vehicles_requested"] - nc["vehicles_exited"] <= 1e-6 * nc["vehicles_requested"]
+    nc_served = everyone_exited(nc["vehicles_requested"] - nc["vehicles_exited"], nc["vehicles_requested"])
     lines.append(f"| *no control (default command every step)* | | | {nc['steps']} | "
                  f"{'yes' if nc_served else 'NO'}"
                  f" | | | | {nc['degradation_pct']['avg_total_min']:+.2f} % | "

@@ -21,7 +21,9 @@ values (about a millisecond) to get the conic data ``A x + s = b`` with
 * ``cvxpy-clarabel`` / ``cvxpy-highs``: the plain ``problem.solve`` routes.
 
 Every route returns a `SolveResult` with the variables as arrays and a
-status; it never raises for solver trouble (the caller falls back).
+status; it never raises for solver trouble (the caller falls back).  A
+programming error (a `TypeError`, `AttributeError`, ... in this code) is not
+solver trouble: it propagates, so it is seen instead of silently falling back.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ ITERATION_LIMIT = "warm start iteration limit"
 MAX_ITERATIONS = 2**31 - 1  # HiGHS's default: no limit
 EDGE_WEIGHTS = {"choose": -1, "dantzig": 0, "devex": 1, "steepest-edge": 2}  # HiGHS's option values
 ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "cvxpy-clarabel", "cvxpy-highs")
+# What solver trouble raises: the solvers' own errors (HiGHS and Clarabel raise
+# RuntimeError), parameter values cvxpy refuses (ValueError), numerical failure
+SOLVER_ERRORS = (cp.error.SolverError, RuntimeError, ValueError, ArithmeticError, np.linalg.LinAlgError, MemoryError)
 
 
 @dataclass(frozen=True)
@@ -214,7 +219,7 @@ class LPSolver:
             cold.status = cold.status if cold.ok else f"{res.status}, then interior point: {cold.status}"
             cold.method = "interior point after warm stall"
             return cold
-        except Exception as err:  # noqa: BLE001 -- any solver trouble becomes a status
+        except SOLVER_ERRORS as err:
             return SolveResult(status=f"error: {type(err).__name__}: {err}", ok=False,
                                solve_time_s=time.perf_counter() - t0)
 

@@ -29,6 +29,7 @@ from mfd_sim.network import ConfigError, load_network
 
 from .bag import read_bag
 from .bag_eval import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
+from .problem import STRATEGIES
 from .processes import Child, wait_any
 
 PROG = "mfd-suite"
@@ -40,7 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--params-file", help="ROS parameters YAML for all three nodes (e.g. config/suite.params.yaml)")
     ap.add_argument("--config", help="network YAML (default: the packaged Manhattan grid)")
     ap.add_argument("--scenario", help="demand scenario (default: the network's default)")
-    ap.add_argument("--strategy", choices=("proposed", "wdm", "nc", "sp"))
+    ap.add_argument("--strategy", choices=STRATEGIES)
     ap.add_argument("--horizon", type=int, help="prediction horizon in steps")
     ap.add_argument("--steps", type=int, help="stop after this many steps (default: until the network is empty)")
     ap.add_argument("--out", help="output directory (default: results/suite/<date>-<time>)")

@@ -11,13 +11,20 @@ from .plant import Plant, PlantState, StepRecord
 
 Controller = Callable[[PlantState], "PlantCommand | None"]
 
+EXITED_RTOL = 1e-6  # vehicles left, relative to those that requested entry, counted as none
+
+
+def everyone_exited(present: float, requested: float) -> bool:
+    """No vehicle is left in the network, buffers, queues or chargers (to EXITED_RTOL of the demand)."""
+    return present <= EXITED_RTOL * max(1.0, requested)
+
 
 def run_is_over(net: Network, scenario: Scenario, state: PlantState) -> bool:
     """Demand has ended and every vehicle has exited (or the run hit max_run_min)."""
     if state.step >= net.max_steps:
         return True
     demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min
-    return demand_over and state.vehicles_present() <= 1e-6 * max(1.0, state.requested)
+    return demand_over and everyone_exited(state.vehicles_present(), state.requested)
 
 
 def run_plant(

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mfd_sim.runner import everyone_exited
+
 RUNS_DIR = "runs"
 CONFIG_COPY = "config.yaml"
 
@@ -162,7 +164,7 @@ def metrics_from_trajectory(traj: dict) -> dict:
     demand_over = steps * float(traj["sampling_time_s"]) / 60.0 >= float(traj["demand_end_min"])
     return {
         "steps": steps,
-        "all_exited": bool(demand_over and present_end <= 1e-6 * max(1.0, requested)),
+        "all_exited": bool(demand_over and everyone_exited(present_end, requested)),
         "vehicles_requested": requested,
         "vehicles_exited": exited,
         "vehicles_remaining": present_end,

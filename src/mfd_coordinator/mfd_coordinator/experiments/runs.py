@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mfd_sim.network import Network
+from mfd_sim.runner import everyone_exited
 
 from ..coordinator import run_closed_loop, run_open_loop, tracking_errors
 from ..lp_model import run_on_lp_model, run_open_loop_on_lp_model
@@ -169,7 +170,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         "control_period": spec.control_period if spec.mode.startswith("mpc") else horizon,
         "solver": spec.solver,
         **m,
-        "all_exited": bool(demand_over and state.vehicles_present() <= 1e-6 * max(1.0, state.requested)),
+        "all_exited": bool(demand_over and everyone_exited(state.vehicles_present(), state.requested)),
         "vehicles_remaining": float(state.vehicles_present()),
         **tracking_columns(tracking),
         "solves": int(len(times)),
