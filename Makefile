@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 OUT    ?= results
 # The main job's rolling horizon: H steps, re-solved every M steps (see README, Performance).
-H      ?= 20   # = mfd_coordinator.problem.DEFAULT_HORIZON, the default of every entry point
+H      ?= 20   # = mfd_coordinator.lp.problem.DEFAULT_HORIZON, the default of every entry point
 M      ?= 1
 JOBS   ?= 2
 

@@ -1,16 +1,1 @@
-# A short run of the default case for a first look or a smoke test (about a minute):
-# horizon 10, 30 steps.  Use as config/suite.params.yaml.
-simulator:
-  ros__parameters:
-    scenario: heavy
-    mode: lockstep
-    lockstep_timeout_s: 60.0
-    max_steps: 30
-    forecast_steps: 60
-    log_every: 5
-
-coordinator:
-  ros__parameters:
-    strategy: proposed
-    horizon: 10
-    time_limit_s: 30.0
+../src/mfd_coordinator/mfd_coordinator/bringup/config/quick.params.yaml

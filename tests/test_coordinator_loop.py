@@ -12,8 +12,8 @@ import pytest
 
 from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.coordinator import Coordinator, run_closed_loop, run_open_loop
-from mfd_coordinator.problem import STRATEGIES, ProblemSettings
-from mfd_coordinator.solvers import LPSolver, SolveResult, SolverSettings
+from mfd_coordinator.lp.problem import STRATEGIES, ProblemSettings
+from mfd_coordinator.lp.solvers import LPSolver, SolveResult, SolverSettings
 from mfd_sim.command import default_command, validate_command
 from mfd_sim.model import demand_series, entry_capacity
 from mfd_sim.network import grid_network_dict, load_network, network_from_dict
@@ -381,7 +381,7 @@ def test_a_planned_step_that_cannot_be_made_valid_is_no_command(monkeypatch):
     def refuse(_net, _cmd):
         raise ValueError("route: shares do not sum to 1")
 
-    monkeypatch.setattr("mfd_coordinator.plan.validate_command", refuse)
+    monkeypatch.setattr("mfd_coordinator.lp.plan.validate_command", refuse)
     assert plan.command_at(plan.start_step + 2) is None  # the caller falls back
     assert plan.command_at(plan.start_step) is not None  # built before, kept
 

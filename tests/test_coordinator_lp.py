@@ -24,10 +24,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lp_evaluator import check_plan, next_hops
-from mfd_coordinator.plan import ZERO_FLOW, plan_commands, planned_commands
-from mfd_coordinator.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
-from mfd_coordinator.solvers import LPSolver, SolverSettings
-from mfd_coordinator.state_io import lp_parameters
+from mfd_coordinator.lp.inputs import lp_parameters
+from mfd_coordinator.lp.plan import ZERO_FLOW, plan_commands, planned_commands
+from mfd_coordinator.lp.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
+from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.command import outflow_share_sum, validate_command
 from mfd_sim.model import demand_series, sending_flow, shortest_path_next_hop
 from mfd_sim.network import grid_network_dict, load_network, network_from_dict
@@ -624,8 +624,8 @@ def test_a_later_step_gives_a_layers_excess_to_its_regions_other_layers():
     # vehicles (twice their share) and 1 EV over 1 -> 2. The plant can send only
     # 1.62 of group 0; the other 1.62 go to the EVs, which can still send 2.78
     # more: 2.62 EVs cross, the region's 4.24 planned vehicles are kept.
-    from mfd_coordinator.layout import build_layout
-    from mfd_coordinator.plan import PlannedCommands
+    from mfd_coordinator.lp.layout import build_layout
+    from mfd_coordinator.lp.plan import PlannedCommands
 
     net = network_from_dict(line_dict(2, groups=EV2, region={"chargers": 0.0}))
     lay = build_layout(net)
@@ -652,8 +652,8 @@ def _held_line_plan(admit_all: bool):
     in the buffer; at step 1 it sends region 1's 6 over 1 -> 2, exits region
     2's 6 and admits the 5: after it, 9 in region 1 and 10 in region 2.
     """
-    from mfd_coordinator.layout import build_layout
-    from mfd_coordinator.plan import PlannedCommands
+    from mfd_coordinator.lp.layout import build_layout
+    from mfd_coordinator.lp.plan import PlannedCommands
 
     net = network_from_dict(line_dict(2, groups=G0))
     lay = build_layout(net)

@@ -6,10 +6,10 @@ from pathlib import Path
 import yaml
 
 from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.coordinator_node import PARAMS
 from mfd_coordinator.experiments.cli import build_parser
-from mfd_coordinator.problem import DEFAULT_HORIZON, ProblemSettings
-from mfd_coordinator.solvers import SolverSettings
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
+from mfd_coordinator.lp.solvers import SolverSettings
+from mfd_coordinator.ros.coordinator_node import PARAMS
 from mfd_sim.network import load_network
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,3 +32,12 @@ def test_the_horizon_and_time_limit_defaults_agree_across_entry_points():
     } == dict.fromkeys(["LP", "Coordinator", "node", "suite.params", "make", "mfd-experiment"], DEFAULT_HORIZON)
     assert SolverSettings().time_limit_s == node["time_limit_s"] == suite["time_limit_s"] == 30.0
     assert node["control_period"] == suite["control_period"] == experiment.control_period == 1
+
+
+def test_mfd_suite_runs_the_installed_parameter_file_unless_told_otherwise():
+    from mfd_coordinator.bringup.suite import packaged_params
+
+    installed = packaged_params()
+    # the repository's config/suite.params.yaml is a link to the installed file
+    assert installed.is_file() and installed.read_text() == (ROOT / "config" / "suite.params.yaml").read_text()
+    assert packaged_params("quick.params.yaml").is_file()

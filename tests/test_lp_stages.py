@@ -5,7 +5,8 @@ import pytest
 
 from mfd_coordinator.coordinator import Coordinator, run_closed_loop
 from mfd_coordinator.experiments.cli import main as experiment_main
-from mfd_coordinator.problem import (
+from mfd_coordinator.lp.inputs import lp_parameters
+from mfd_coordinator.lp.problem import (
     ProblemSettings,
     _release_matrix,
     _shift_matrix,
@@ -14,8 +15,7 @@ from mfd_coordinator.problem import (
     stage_starts,
     stage_sums,
 )
-from mfd_coordinator.solvers import LPSolver
-from mfd_coordinator.state_io import lp_parameters
+from mfd_coordinator.lp.solvers import LPSolver
 from mfd_sim.network import network_from_dict
 from mfd_sim.plant import Plant, empty_state
 from netfactory import single_dict

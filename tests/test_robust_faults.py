@@ -1,4 +1,4 @@
-"""Faults in closed loop on a small network (`mfd_coordinator.robustness`, the `mfd-robustness` command).
+"""Faults in closed loop on a small network (`mfd_coordinator.tools.robustness`, the `mfd-robustness` command).
 
 A 3 x 3 grid near its capacity (3300 veh/h for 20 minutes: the coordinator
 clears it in 33 steps of 60 s, the plant's default command alone gridlocks
@@ -19,8 +19,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mfd_coordinator import robustness as rb
 from mfd_coordinator.coordinator import run_closed_loop
+from mfd_coordinator.tools import robustness as rb
 from mfd_sim.network import load_network
 
 # the fault runs drive the nodes in-process; some start processes too (marked there)

@@ -36,8 +36,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.coordinator_node import CoordinatorNode
-from mfd_coordinator.robustness import small_network_dict, write_network
+from mfd_coordinator.ros.coordinator_node import CoordinatorNode
+from mfd_coordinator.tools.robustness import small_network_dict, write_network
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,

@@ -47,6 +47,7 @@ def test_colcon_installs_the_packages_executables_and_data(workspace):
         assert names <= {f.name for f in (workspace / "install" / pkg / "lib" / pkg).iterdir()}, pkg
     assert (workspace / "install/mfd_coordinator/share/mfd_coordinator/launch/mfd_suite.launch.py").exists()
     assert (workspace / "install/mfd_sim/share/mfd_sim/config/manhattan16.yaml").exists()
+    assert (workspace / "install/mfd_coordinator/share/mfd_coordinator/config/suite.params.yaml").exists()
     # the workspace's code is what runs, not the checkout's, and the ament index finds the packages
     p = _in_ws(workspace, "python -c 'import mfd_sim, mfd_coordinator; print(mfd_sim.__file__); "
                           "from ament_index_python.packages import get_package_prefix as g; "

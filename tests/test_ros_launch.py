@@ -76,6 +76,15 @@ def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
     assert type(on_exit["on_exit"][0].kwargs["event"]).__name__ == "Shutdown"
 
 
+def test_the_params_file_defaults_to_the_installed_one(monkeypatch):
+    # in a ROS install (an ament index), as nav2_bringup does; without one (pip), the nodes' defaults
+    index = types.ModuleType("ament_index_python.packages")
+    index.get_package_share_directory = lambda pkg: f"/opt/ws/install/{pkg}/share/{pkg}"
+    monkeypatch.setitem(sys.modules, "ament_index_python.packages", index)
+    declared, _ = _actions(monkeypatch)
+    assert declared["params_file"] == "/opt/ws/install/mfd_coordinator/share/mfd_coordinator/config/suite.params.yaml"
+
+
 @pytest.mark.parametrize("record", ["false", "False", "0"])
 def test_launch_without_recorder_or_params_file(monkeypatch, record):
     _, actions = _actions(monkeypatch, record=record)

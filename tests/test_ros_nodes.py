@@ -7,12 +7,12 @@ import time
 import numpy as np
 import pytest
 
-from mfd_coordinator import coordinator_node
-from mfd_coordinator.bag import read_bag
-from mfd_coordinator.bag_eval import decode_run, recorded_metrics, rerun_coordinator
+from mfd_coordinator.bags.evaluate import decode_run, recorded_metrics, rerun_coordinator
+from mfd_coordinator.bags.recorder_node import RecorderNode
+from mfd_coordinator.bags.storage import read_bag
 from mfd_coordinator.coordinator import Coordinator, run_closed_loop
-from mfd_coordinator.coordinator_node import CoordinatorNode
-from mfd_coordinator.recorder_node import RecorderNode
+from mfd_coordinator.ros import coordinator_node
+from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,
@@ -108,7 +108,7 @@ def test_replayed_bag_delivers_the_recorded_commands(recorded):
     """Play the bag (rate 0: as fast as possible) into a subscriber: the same command texts arrive."""
     from std_msgs.msg import String
 
-    from mfd_coordinator.bag_player import BagPlayer
+    from mfd_coordinator.bags.player import BagPlayer
 
     _, _, bag_path = recorded
     bag = read_bag(bag_path, {COMMAND_TOPIC, STATE_TOPIC})
@@ -132,8 +132,8 @@ def test_replayed_bag_delivers_the_recorded_commands(recorded):
 
 def test_replay_keeps_the_recorded_timing(tmp_path):
     """rate 1: messages go out as far apart as they were recorded (rate 4: a quarter)."""
-    from mfd_coordinator.bag import BagWriter, string_to_cdr
-    from mfd_coordinator.bag_player import BagPlayer
+    from mfd_coordinator.bags.player import BagPlayer
+    from mfd_coordinator.bags.storage import BagWriter, string_to_cdr
 
     w = BagWriter(tmp_path / "b")
     for i in range(3):

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 
-from mfd_coordinator.bag import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
-from mfd_coordinator.command_service import CommandService, status_text
+from mfd_coordinator.bags.storage import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
 from mfd_coordinator.coordinator import Coordinator, StepStatus, run_closed_loop
+from mfd_coordinator.ros.command_service import CommandService, status_text
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     STATE_TOPIC,
@@ -258,8 +258,8 @@ def test_docs_list_every_parameter():
     """docs/ros.md documents each node's parameters; a new parameter must be added there too."""
     from pathlib import Path
 
-    from mfd_coordinator.coordinator_node import PARAMS as COORD
-    from mfd_coordinator.recorder_node import PARAMS as REC
+    from mfd_coordinator.bags.recorder_node import PARAMS as REC
+    from mfd_coordinator.ros.coordinator_node import PARAMS as COORD
     from mfd_sim.simulator_node import PARAMS as SIM
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "ros.md").read_text()
@@ -270,7 +270,7 @@ def test_docs_list_every_parameter():
 
 
 def test_missing_steps_of_a_recording_are_named_in_one_line():
-    from mfd_coordinator.bag_eval import RecordedRun, gaps_text, missing_steps
+    from mfd_coordinator.bags.evaluate import RecordedRun, gaps_text, missing_steps
 
     run = RecordedRun()
     run.states = {k: object() for k in range(21) if k != 20}

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from mfd_coordinator.problem import ProblemSettings, build_problem
-from mfd_coordinator.solvers import LPSolver, SolverSettings
-from mfd_coordinator.state_io import lp_parameters
+from mfd_coordinator.lp.inputs import lp_parameters
+from mfd_coordinator.lp.problem import ProblemSettings, build_problem
+from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.model import demand_series
 from mfd_sim.network import load_network
 from mfd_sim.runner import run_plant
@@ -66,7 +66,7 @@ def test_exactly_the_warm_starts_over_the_iteration_budget_give_way(case):
 
 
 def test_the_default_budget_grows_with_the_lp():
-    from mfd_coordinator.solvers import warm_budget
+    from mfd_coordinator.lp.solvers import warm_budget
 
     auto = SolverSettings()
     # 0.175 iterations per variable, at least 5000: the default case at H = 20 has

@@ -8,12 +8,20 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
+    package_data={package_name: ["bringup/config/*.yaml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
+        ("share/" + package_name + "/config", glob(package_name + "/bringup/config/*.yaml")),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy", "matplotlib", "tqdm", "rosbags"],
+    # the field node (the coordinator) needs only these; the rest are extras
+    install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy"],
+    extras_require={
+        "bags": ["rosbags"],  # the recorder, replay and mfd-suite
+        "experiments": ["matplotlib", "tqdm"],  # mfd-experiment, mfd-report
+        "tools": ["rosbags"],  # mfd-bench, mfd-robustness (they start suites)
+    },
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
     maintainer_email="maintainers@mfd-coordinator.org",
@@ -25,16 +33,16 @@ setup(
     entry_points={
         "console_scripts": [
             "mfd-experiment = mfd_coordinator.experiments.cli:main",
-            "mfd-bench = mfd_coordinator.bench:main",
+            "mfd-bench = mfd_coordinator.tools.bench:main",
             "mfd-report = mfd_coordinator.experiments.cli:report_main",
-            "coordinator = mfd_coordinator.coordinator_node:main",
-            "mfd-coordinator = mfd_coordinator.coordinator_node:main",
-            "recorder = mfd_coordinator.recorder_node:main",
-            "mfd-recorder = mfd_coordinator.recorder_node:main",
-            "replay = mfd_coordinator.replay:main",
-            "mfd-replay = mfd_coordinator.replay:main",
-            "mfd-suite = mfd_coordinator.suite:main",
-            "mfd-robustness = mfd_coordinator.robustness:main",
+            "coordinator = mfd_coordinator.ros.coordinator_node:main",
+            "mfd-coordinator = mfd_coordinator.ros.coordinator_node:main",
+            "recorder = mfd_coordinator.bags.recorder_node:main",
+            "mfd-recorder = mfd_coordinator.bags.recorder_node:main",
+            "replay = mfd_coordinator.bags.replay:main",
+            "mfd-replay = mfd_coordinator.bags.replay:main",
+            "mfd-suite = mfd_coordinator.bringup.suite:main",
+            "mfd-robustness = mfd_coordinator.tools.robustness:main",
         ],
     },
 )

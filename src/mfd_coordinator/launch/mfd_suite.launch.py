@@ -3,10 +3,15 @@
     ros2 launch mfd_coordinator mfd_suite.launch.py [params_file:=/abs/path.yaml] [record:=true]
         [bag_path:=/abs/bag_dir]
 
+`params_file` defaults to the installed share/mfd_coordinator/config/suite.params.yaml
+(the default case), as nav2_bringup does with its parameters.
+
 The run ends when the simulator does (its exit_on_done), which shuts the
 launch down; launch then sends SIGINT to the others and the recorder
 finalises its bag.  The pip install's `mfd-suite` does the same without launch.
 """
+
+import os
 
 from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler
 from launch.event_handlers import OnProcessExit
@@ -40,9 +45,19 @@ def _nodes(context):
     return actions
 
 
+def _installed_params() -> str:
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return os.path.join(get_package_share_directory("mfd_coordinator"), "config", "suite.params.yaml")
+    except (ImportError, LookupError, OSError):  # no ament index (a pip install): the nodes' own defaults
+        return ""
+
+
 def generate_launch_description():
     return LaunchDescription([
-        DeclareLaunchArgument("params_file", default_value="", description="ROS params YAML for all nodes"),
+        DeclareLaunchArgument("params_file", default_value=_installed_params(),
+                              description="ROS params YAML for all nodes ('' for the nodes' own defaults)"),
         DeclareLaunchArgument("record", default_value="true", description="record a bag"),
         DeclareLaunchArgument("bag_path", default_value="", description="bag directory; empty: ./mfd_bag_<time>"),
         OpaqueFunction(function=_nodes),

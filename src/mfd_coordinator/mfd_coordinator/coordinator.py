@@ -18,17 +18,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mfd_coordinator.lp.inputs import lp_parameters
+from mfd_coordinator.lp.plan import EXECUTIONS, Plan, planned_commands
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings, build_problem
+from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.command import PlantCommand, default_command
 from mfd_sim.metrics import RunMetrics, summarise
 from mfd_sim.model import demand_series
 from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
 from mfd_sim.runner import run_is_over
-
-from .plan import EXECUTIONS, Plan, planned_commands
-from .problem import DEFAULT_HORIZON, ProblemSettings, build_problem
-from .solvers import LPSolver, SolverSettings
-from .state_io import lp_parameters
 
 
 @dataclass

@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, control_loop
+from mfd_coordinator.lp.plan import Plan
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
+from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_sim.model import region_density, sending_flow
 from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
-
-from .coordinator import ClosedLoopResult, Coordinator, control_loop
-from .plan import Plan
-from .problem import DEFAULT_HORIZON, ProblemSettings
-from .solvers import SolverSettings
 
 
 def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarray) -> tuple[PlantState, StepRecord]:

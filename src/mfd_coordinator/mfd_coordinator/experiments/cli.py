@@ -21,13 +21,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from mfd_sim.network import ConfigError, load_network, packaged_config
-
-from ..plan import EXECUTIONS
-from ..problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
-from ..solvers import ROUTES
-from . import figures as figs
-from .outputs import (
+from mfd_coordinator.experiments import figures as figs
+from mfd_coordinator.experiments.outputs import (
     CONFIG_COPY,
     MODEL_COLUMNS,
     command_line,
@@ -45,7 +40,11 @@ from .outputs import (
     write_json,
     write_metrics,
 )
-from .runs import MODES, RunSpec, run_all, seed_everything
+from mfd_coordinator.experiments.runs import MODES, RunSpec, run_all, seed_everything
+from mfd_coordinator.lp.plan import EXECUTIONS
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
+from mfd_coordinator.lp.solvers import ROUTES
+from mfd_sim.network import ConfigError, load_network, packaged_config
 
 DEFAULT_CONTROL_PERIOD = 1
 

@@ -22,14 +22,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
+from mfd_coordinator.coordinator import run_closed_loop, run_open_loop, tracking_errors
+from mfd_coordinator.experiments.outputs import FAILED_SOURCES, run_key, tracking_columns
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON
+from mfd_coordinator.lp.solvers import SolverSettings
+from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
 from mfd_sim.network import Network
 from mfd_sim.runner import everyone_exited
-
-from ..coordinator import run_closed_loop, run_open_loop, tracking_errors
-from ..lp_model import run_on_lp_model, run_open_loop_on_lp_model
-from ..problem import DEFAULT_HORIZON
-from ..solvers import SolverSettings
-from .outputs import FAILED_SOURCES, run_key, tracking_columns
 
 # mpc-lp / open-loop-lp: the same runs on the LP's own model instead of the plant (lp_model.py)
 MODES = ("mpc", "open-loop", "mpc-lp", "open-loop-lp")

@@ -32,11 +32,10 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
+from mfd_coordinator.lp.layout import Layout, build_layout
 from mfd_sim.command import sp_route_shares
 from mfd_sim.model import free_flow_steps
 from mfd_sim.network import Network
-
-from .layout import Layout, build_layout
 
 STRATEGIES = ("proposed", "wdm", "nc", "sp")
 # The rolling horizon every entry point defaults to (mfd-experiment, the

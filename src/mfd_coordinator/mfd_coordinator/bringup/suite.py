@@ -19,18 +19,18 @@ import signal
 import sys
 import threading
 import time
+from importlib import resources
 from pathlib import Path
 
 import yaml
 
+from mfd_coordinator.bags.evaluate import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
+from mfd_coordinator.bags.storage import read_bag
+from mfd_coordinator.bringup.processes import Child, wait_any
+from mfd_coordinator.lp.problem import STRATEGIES
 from mfd_msgs_py import start_gate
 from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
-
-from .bag import read_bag
-from .bag_eval import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
-from .problem import STRATEGIES
-from .processes import Child, wait_any
 
 PROG = "mfd-suite"
 DRAIN_S = 1.0  # after the simulator ends: the last messages reach the recorder
@@ -38,7 +38,9 @@ DRAIN_S = 1.0  # after the simulator ends: the last messages reach the recorder
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].split(": ", 1)[1])
-    ap.add_argument("--params-file", help="ROS parameters YAML for all three nodes (e.g. config/suite.params.yaml)")
+    ap.add_argument("--params-file", default=None,
+                    help="ROS parameters YAML for all three nodes (default: the installed suite.params.yaml, "
+                    "the default case; '' for the nodes' own defaults)")
     ap.add_argument("--config", help="network YAML (default: the packaged Manhattan grid)")
     ap.add_argument("--scenario", help="demand scenario (default: the network's default)")
     ap.add_argument("--strategy", choices=STRATEGIES)
@@ -87,7 +89,7 @@ def _file_param(path: str | None, node: str, name: str):
     return None
 
 
-NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.coordinator_node", "mfd_coordinator.recorder_node")
+NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.ros.coordinator_node", "mfd_coordinator.bags.recorder_node")
 
 
 def check_children(children: dict, params_file: str | None) -> None:
@@ -163,8 +165,8 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         sim["forecast_steps"] = max(60, args.horizon)  # the coordinator must see its whole horizon
     children = {}
     if record:
-        children["recorder"] = ("mfd_coordinator.recorder_node", {"bag_path": str(out / "bag")})
-    children["coordinator"] = ("mfd_coordinator.coordinator_node", coord)
+        children["recorder"] = ("mfd_coordinator.bags.recorder_node", {"bag_path": str(out / "bag")})
+    children["coordinator"] = ("mfd_coordinator.ros.coordinator_node", coord)
     children["simulator"] = ("mfd_sim.simulator_node", sim)
     return children
 
@@ -215,8 +217,15 @@ def print_summary(summary: dict, file=sys.stdout) -> None:
         print(f"metrics from the bag: {from_bag['error']}", file=file)
 
 
+def packaged_params(name: str = "suite.params.yaml") -> Path:
+    """An installed parameter file (found by importlib.resources: pip, editable and colcon installs)."""
+    return Path(str(resources.files("mfd_coordinator.bringup") / "config" / name))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.params_file is None:
+        args.params_file = str(packaged_params())
     out = Path(args.out or Path("results") / "suite" / time.strftime("%Y%m%d-%H%M%S")).resolve()
     if (out / "bag").exists():
         print(f"{PROG}: {out / 'bag'} exists already; choose another --out", file=sys.stderr)

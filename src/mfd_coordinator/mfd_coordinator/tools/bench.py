@@ -46,13 +46,12 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
     it finished.
     """
     try:
+        from mfd_coordinator.lp.inputs import lp_parameters
+        from mfd_coordinator.lp.plan import plan_commands
+        from mfd_coordinator.lp.problem import ProblemSettings, build_problem
+        from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
         from mfd_sim.model import demand_series
         from mfd_sim.network import grid_network_dict, load_network, network_from_dict
-
-        from .plan import plan_commands
-        from .problem import ProblemSettings, build_problem
-        from .solvers import LPSolver, SolverSettings
-        from .state_io import lp_parameters
 
         net = load_network() if grid == (4, 4) else network_from_dict(grid_network_dict(*grid))
         sc = net.scenario("heavy")
@@ -92,14 +91,13 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
 def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None):
     """Child process: the coordinator on the plant, as in the main job, timing every solve."""
     try:
+        from mfd_coordinator.coordinator import Coordinator, tracking_errors
+        from mfd_coordinator.lp.solvers import SolverSettings
         from mfd_sim.metrics import summarise
         from mfd_sim.model import demand_series
         from mfd_sim.network import load_network, packaged_config
         from mfd_sim.plant import Plant
         from mfd_sim.runner import run_is_over
-
-        from .coordinator import Coordinator, tracking_errors
-        from .solvers import SolverSettings
 
         net = load_network(packaged_config(config) if config else None)
         sc = net.scenario("heavy")
@@ -132,9 +130,8 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None)
 
 def _grid_of(config: str) -> tuple[int, int]:
     """(rows, cols) of a packaged network file's grid, for the table; (regions, 1) if it is none."""
+    from mfd_coordinator.experiments.figures import grid_shape
     from mfd_sim.network import load_network, packaged_config
-
-    from .experiments.figures import grid_shape
 
     net = load_network(packaged_config(f"{config}.yaml"))
     return grid_shape(net) or (net.n_regions, 1)

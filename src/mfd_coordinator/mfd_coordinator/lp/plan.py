@@ -45,13 +45,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mfd_coordinator.lp.layout import Layout
+from mfd_coordinator.lp.problem import LPParameters
 from mfd_sim.command import PlantCommand, clamped_command, validate_command
 from mfd_sim.model import sending_flow
 from mfd_sim.network import Network
 from mfd_sim.plant import PlantState
-
-from .layout import Layout
-from .problem import LPParameters
 
 ZERO_FLOW = 1e-6  # vehicles
 EXECUTIONS = ("predicted", "measured")

@@ -52,6 +52,7 @@ from typing import Callable
 import numpy as np
 import yaml
 
+from mfd_coordinator.coordinator import Coordinator, run_closed_loop
 from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC, decode_command, decode_state
 from mfd_msgs_py.domains import DomainReservation, reserve_domain_id
 from mfd_sim.command import default_command
@@ -61,8 +62,6 @@ from mfd_sim.model import demand_series
 from mfd_sim.network import Network, grid_network_dict, load_network
 from mfd_sim.plant import Plant, StepRecord
 from mfd_sim.runner import everyone_exited, run_is_over, run_plant
-
-from .coordinator import Coordinator, run_closed_loop
 
 PROG = "mfd-robustness"
 RAW_COMMAND_TOPIC = "/mfd/command_raw"
@@ -299,7 +298,7 @@ def _expire_lockstep_timeout(sim) -> None:
 
 
 def _coordinator_node(ros: _Ros, net_path: Path, horizon: int):
-    from .coordinator_node import CoordinatorNode
+    from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 
     return ros.add(CoordinatorNode(context=ros.coordinator_context, network_config=str(net_path), horizon=horizon,
                                    hold_steps=HOLD_STEPS))
@@ -447,7 +446,7 @@ def delay_fate(seed: int, max_delay: int = 3) -> Callable[[int], int | None]:
 
 
 def _coordinator_argv(net_path: Path, horizon: int) -> list[str]:
-    return [sys.executable, "-m", "mfd_coordinator.coordinator_node", "--ros-args",
+    return [sys.executable, "-m", "mfd_coordinator.ros.coordinator_node", "--ros-args",
             "-p", f"network_config:={net_path}", "-p", f"horizon:={horizon}", "-p", f"hold_steps:={HOLD_STEPS}"]
 
 
@@ -466,7 +465,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
     default command.  The new coordinator joins with a fresh `Coordinator`
     (cold solver) and answers the next state.
     """
-    from .processes import Child
+    from mfd_coordinator.bringup.processes import Child
 
     t0 = time.monotonic()
     kill_at = kill_at if kill_at is not None else max(2, setup.baseline.metrics.steps // 3)
@@ -474,7 +473,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
     domain = setup.domain()
     ros = _Ros(domain)
     trace = _Trace()
-    from .suite import _env
+    from mfd_coordinator.bringup.suite import _env
 
     env = _env(domain)
     children = []

@@ -14,7 +14,7 @@ import time
 from rclpy.duration import Duration
 from std_msgs.msg import String
 
-from .bag import Bag, rclpy_profile
+from mfd_coordinator.bags.storage import Bag, rclpy_profile
 
 
 class BagPlayer:

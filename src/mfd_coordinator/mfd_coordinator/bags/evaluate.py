@@ -16,6 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mfd_coordinator.bags.storage import Bag
+from mfd_coordinator.coordinator import Coordinator
+from mfd_coordinator.lp.solvers import SolverSettings
+from mfd_coordinator.ros.command_service import covering_forecast, status_text
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,
@@ -34,11 +38,6 @@ from mfd_msgs_py import (
 from mfd_sim.messages import COMMAND_ARRAYS, command_from_msg, state_from_msg
 from mfd_sim.metrics import RunMetrics, summarise
 from mfd_sim.network import Network
-
-from .bag import Bag
-from .command_service import covering_forecast, status_text
-from .coordinator import Coordinator
-from .solvers import SolverSettings
 
 _DECODERS = {
     STATE_TOPIC: decode_state,

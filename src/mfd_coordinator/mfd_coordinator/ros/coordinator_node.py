@@ -14,14 +14,13 @@ import sys
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from mfd_coordinator.coordinator import Coordinator
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
+from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
+from mfd_coordinator.ros.command_service import CommandService
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
 from mfd_sim.network import load_network
-
-from .command_service import CommandService
-from .coordinator import Coordinator
-from .problem import DEFAULT_HORIZON, STRATEGIES
-from .solvers import ROUTES, SolverSettings
 
 PROG = "coordinator"
 DESCRIPTION = (

@@ -35,7 +35,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
-from .problem import CoordinatorProblem, LPParameters
+from mfd_coordinator.lp.problem import CoordinatorProblem, LPParameters
 
 IPM = "ipx"  # HiGHS's interior point, named explicitly
 ITERATION_LIMIT = "warm start iteration limit"

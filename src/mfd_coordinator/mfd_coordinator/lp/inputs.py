@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from mfd_coordinator.lp.layout import Layout
+from mfd_coordinator.lp.problem import LPParameters
 from mfd_sim.model import sending_flow
 from mfd_sim.network import Network
 from mfd_sim.plant import PlantState
-
-from .layout import Layout
-from .problem import LPParameters
 
 
 def lp_parameters(net: Network, lay: Layout, state: PlantState, forecast: np.ndarray, horizon: int) -> LPParameters:

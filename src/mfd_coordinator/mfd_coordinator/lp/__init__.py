@@ -1,0 +1,43 @@
+"""The coordinator's linear program: index map, problem, solver routes, plan -> command, inputs.
+
+* `layout`: the LP's index map (layers, edges, EV layers) and incidence matrices;
+* `problem`: the DPP problem in cvxpy (MODEL.md section 4), its settings and stages;
+* `solvers`: the solver routes (HiGHS warm simplex by default) behind `LPSolver`;
+* `plan`: an LP solution turned into plant commands;
+* `inputs`: the LP's parameter values from a measured plant state and a forecast.
+
+No ROS here: the rolling horizon (`mfd_coordinator.coordinator`) and the node
+(`mfd_coordinator.ros`) are built on it.
+"""
+
+from mfd_coordinator.lp.inputs import lp_parameters
+from mfd_coordinator.lp.layout import Layout, build_layout
+from mfd_coordinator.lp.plan import Plan, PlannedCommands, planned_commands
+from mfd_coordinator.lp.problem import (
+    DEFAULT_HORIZON,
+    STRATEGIES,
+    CoordinatorProblem,
+    LPParameters,
+    ProblemSettings,
+    build_problem,
+)
+from mfd_coordinator.lp.solvers import ROUTES, LPSolver, SolveResult, SolverSettings
+
+__all__ = [
+    "DEFAULT_HORIZON",
+    "ROUTES",
+    "STRATEGIES",
+    "CoordinatorProblem",
+    "LPParameters",
+    "LPSolver",
+    "Layout",
+    "Plan",
+    "PlannedCommands",
+    "ProblemSettings",
+    "SolveResult",
+    "SolverSettings",
+    "build_layout",
+    "build_problem",
+    "lp_parameters",
+    "planned_commands",
+]
