@@ -398,3 +398,13 @@ def test_encoding_imports_neither_ros_nor_mfd_sim():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_command_message_carries_exactly_the_plant_commands_arrays():
+    from dataclasses import fields
+
+    from mfd_msgs_py import CommandMsg
+    from mfd_sim.command import COMMAND_FIELDS, PlantCommand
+
+    arrays = tuple(f.name for f in fields(CommandMsg) if "spec" in f.metadata and f.metadata["spec"].kind == "array")
+    assert COMMAND_FIELDS == tuple(f.name for f in fields(PlantCommand)) == arrays

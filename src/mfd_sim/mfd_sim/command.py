@@ -25,7 +25,7 @@ density. The default command holds nothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -47,8 +47,13 @@ class PlantCommand:
     def copy(self) -> "PlantCommand":
         return PlantCommand(*(np.array(a, dtype=float, copy=True) for a in self.arrays()))
 
-    def arrays(self):
-        return (self.admission, self.route, self.charge, self.exit, self.queue_release, self.connect)
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The share arrays, in COMMAND_FIELDS order."""
+        return tuple(getattr(self, name) for name in COMMAND_FIELDS)
+
+
+# the command's arrays by name, in field order: messages, bags and comparisons use this list
+COMMAND_FIELDS = tuple(f.name for f in fields(PlantCommand))
 
 
 def command_shapes(net: Network) -> dict[str, tuple]:

@@ -12,7 +12,7 @@ import numpy as np
 
 from mfd_msgs_py import MAX_OBJECTIVE, CommandMsg, Dims, StateMsg, encode_command, encode_forecast, encode_state
 
-from .command import PlantCommand
+from .command import COMMAND_FIELDS, PlantCommand
 from .network import Network
 from .plant import PlantState
 
@@ -44,17 +44,7 @@ def state_from_msg(msg: StateMsg) -> PlantState:
 
 
 def command_from_msg(msg: CommandMsg) -> PlantCommand:
-    return PlantCommand(
-        admission=np.array(msg.admission, dtype=float),
-        route=np.array(msg.route, dtype=float),
-        charge=np.array(msg.charge, dtype=float),
-        exit=np.array(msg.exit, dtype=float),
-        queue_release=np.array(msg.queue_release, dtype=float),
-        connect=np.array(msg.connect, dtype=float),
-    )
-
-
-COMMAND_ARRAYS = ("admission", "route", "charge", "exit", "queue_release", "connect")
+    return PlantCommand(**{name: np.array(getattr(msg, name), dtype=float) for name in COMMAND_FIELDS})
 
 
 def command_text(

@@ -35,7 +35,8 @@ from mfd_msgs_py import (
     decode_metrics,
     decode_state,
 )
-from mfd_sim.messages import COMMAND_ARRAYS, command_from_msg, state_from_msg
+from mfd_sim.command import COMMAND_FIELDS
+from mfd_sim.messages import command_from_msg, state_from_msg
 from mfd_sim.metrics import RunMetrics, summarise
 from mfd_sim.network import Network
 
@@ -160,7 +161,7 @@ class CommandComparison:
     compared: int = 0
     missing_recorded: list[int] = field(default_factory=list)  # states without a recorded command
     no_forecast: list[int] = field(default_factory=list)
-    max_abs_diff: dict[str, float] = field(default_factory=lambda: dict.fromkeys(COMMAND_ARRAYS, 0.0))
+    max_abs_diff: dict[str, float] = field(default_factory=lambda: dict.fromkeys(COMMAND_FIELDS, 0.0))
     differing_steps: list[int] = field(default_factory=list)  # any share differs by more than tol
     status_mismatches: list[tuple[int, str, str]] = field(default_factory=list)  # (step, recorded, new)
 
@@ -213,7 +214,7 @@ def rerun_coordinator(
         out.compared += 1
         old = command_from_msg(rec)
         worst = 0.0
-        for name in COMMAND_ARRAYS:
+        for name in COMMAND_FIELDS:
             d = float(np.max(np.abs(getattr(new, name) - getattr(old, name)), initial=0.0))
             out.max_abs_diff[name] = max(out.max_abs_diff[name], d)
             worst = max(worst, d)
