@@ -66,7 +66,8 @@ def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
         "coordinator": ("mfd_coordinator", "coordinator"),
         "simulator": ("mfd_sim", "simulator"),
     }
-    assert nodes["coordinator"]["parameters"] == ["/p.yaml"]
+    # the coordinator sends its first command only once the simulator and the recorder have matched it
+    assert nodes["coordinator"]["parameters"] == ["/p.yaml", {"min_command_subscribers": 2}]
     assert nodes["simulator"]["parameters"] == ["/p.yaml", {"min_state_subscribers": 2, "min_forecast_subscribers": 2,
                                                             "min_metrics_subscribers": 1, "min_command_listeners": 1}]
     assert nodes["recorder"]["parameters"] == ["/p.yaml", {"bag_path": "/bags/run1"}]
@@ -90,7 +91,7 @@ def test_launch_without_recorder_or_params_file(monkeypatch, record):
     _, actions = _actions(monkeypatch, record=record)
     nodes = _nodes(actions)
     assert set(nodes) == {"coordinator", "simulator"}
-    assert nodes["coordinator"]["parameters"] == []
+    assert nodes["coordinator"]["parameters"] == [{"min_command_subscribers": 1}]
     assert nodes["simulator"]["parameters"] == [{"min_state_subscribers": 1, "min_forecast_subscribers": 1,
                                                   "min_metrics_subscribers": 0, "min_command_listeners": 0}]
 

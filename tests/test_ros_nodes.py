@@ -18,6 +18,7 @@ from mfd_msgs_py import (
     FORECAST_TOPIC,
     METRICS_TOPIC,
     STATE_TOPIC,
+    command_gate,
     decode_command,
     qos_profile,
     start_gate,
@@ -44,7 +45,7 @@ def ros():
 
 def _suite(ros, tmp_path, record=True, sim_params=None, coord_params=None):
     rec = ros.add(RecorderNode(context=ros.context, bag_path=str(tmp_path / "bag"))) if record else None
-    coord = ros.add(CoordinatorNode(context=ros.context, horizon=H, **(coord_params or {})))
+    coord = ros.add(CoordinatorNode(context=ros.context, horizon=H, **command_gate(record), **(coord_params or {})))
     sim = ros.add(SimulatorNode(
         context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False, log_every=0,
         **start_gate(record),
@@ -238,3 +239,25 @@ def test_the_coordinator_node_takes_the_lp_stages_and_the_iteration_budget(ros):
     # a held plan can only execute one-step stages: refused at start, naming the parameter
     with pytest.raises(ValueError, match="control_period"):
         CoordinatorNode(context=ros.context, horizon=12, fine_steps=4, coarse_step=4, control_period=5)
+
+
+def test_the_first_command_waits_until_every_expected_subscriber_has_matched(ros):
+    # a coordinator told to expect two subscribers (simulator + recorder) holds its
+    # first command while only the simulator listens; a late listener (the
+    # recorder, say) then gets every command from step 0 on
+    from std_msgs.msg import String
+
+    coord = ros.add(CoordinatorNode(context=ros.context, horizon=H, min_command_subscribers=2))
+    sim = ros.add(SimulatorNode(context=ros.context, max_steps=3, forecast_steps=H, exit_on_done=False,
+                                log_every=0, lockstep_timeout_s=60.0, **start_gate(False)))
+    # the state of step 0 reaches the coordinator, and it has solved
+    assert ros.spin_until(lambda: coord.service.coord.plan is not None, SPIN_LIMIT_S)
+    ros.spin_for(0.5)
+    assert sim.session.step == 0 and dict(sim.session.sources) == {}  # no command sent yet
+    got = []
+    ros.node("late").create_subscription(String, COMMAND_TOPIC, lambda m: got.append(m.data),
+                                         qos_profile(COMMAND_TOPIC))
+    assert ros.spin_until(lambda: sim.session.done, SPIN_LIMIT_S)
+    ros.spin_for(0.3)
+    assert dict(sim.session.sources) == {"fresh": 3}
+    assert [decode_command(t, DIMS).valid_from_step for t in got][:3] == [0, 1, 2]

@@ -20,7 +20,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
-from mfd_msgs_py import start_gate
+from mfd_msgs_py import command_gate, start_gate
 
 
 def _nodes(context):
@@ -34,7 +34,7 @@ def _nodes(context):
                      parameters=files + [sim_overrides], output="screen")
     actions = [
         Node(package="mfd_coordinator", executable="coordinator", name="coordinator",
-             parameters=files, output="screen"),
+             parameters=files + [command_gate(record)], output="screen"),
         simulator,
         RegisterEventHandler(OnProcessExit(target_action=simulator,
                                            on_exit=[EmitEvent(event=Shutdown(reason="simulation over"))])),

@@ -37,6 +37,7 @@ from .topics import (
     TOPIC_QOS,
     TOPIC_SCHEMAS,
     QosSpec,
+    command_gate,
     from_ros,
     qos_profile,
     start_gate,

@@ -92,6 +92,18 @@ def start_gate(record: bool) -> dict:
     }
 
 
+def command_gate(record: bool) -> dict:
+    """The coordinator's start-up parameter for the suite: its command publisher matched
+    with the simulator, and the recorder when recording, before its first command.
+
+    The simulator's gate sees the recorder's /mfd/command subscription in the
+    graph, not whether the coordinator's publisher has matched it: on a busy
+    machine that discovery can take longer than a short run, and the bag then
+    holds no command at all.
+    """
+    return {"min_command_subscribers": 2 if record else 1}
+
+
 def qos_profile(topic_or_spec: str | QosSpec, role: str = "subscriber"):
     """rclpy QoSProfile of a topic name (one of TOPIC_QOS) or of a QosSpec.
 

@@ -28,7 +28,7 @@ from mfd_coordinator.bags.evaluate import command_stats, decode_run, gaps_text, 
 from mfd_coordinator.bags.storage import read_bag
 from mfd_coordinator.bringup.processes import Child, wait_any
 from mfd_coordinator.lp.problem import STRATEGIES
-from mfd_msgs_py import start_gate
+from mfd_msgs_py import command_gate, start_gate
 from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
 
@@ -150,7 +150,7 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         "mode": "lockstep",
         **start_gate(record),
     }
-    coord = {}
+    coord = command_gate(record)
     for key, value, target in (
         ("network_config", args.config, (sim, coord)),
         ("scenario", args.scenario, (sim,)),

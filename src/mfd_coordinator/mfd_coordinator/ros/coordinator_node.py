@@ -10,6 +10,7 @@ never stops on input, and the last good plan is what it falls back on.
 from __future__ import annotations
 
 import sys
+import time
 
 from rclpy.node import Node
 from std_msgs.msg import String
@@ -45,9 +46,14 @@ PARAMS = (
     Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)",
           minimum=1),
     Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step", minimum=0),
+    Param("min_command_subscribers", 0, "before the first command, wait until this many subscribers (the "
+          "simulator, a recorder) have matched /mfd/command", minimum=0),
+    Param("startup_timeout_s", 30.0, "longest wait for those subscribers; then send anyway, with a warning",
+          minimum=0),
 )
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
+MATCH_POLL_S = 0.02
 
 
 class CoordinatorNode(Node):
@@ -63,9 +69,8 @@ class CoordinatorNode(Node):
                                fine_steps=p.fine_steps or None, coarse_step=p.coarse_step)
 
         self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
-        self.service = CommandService(
-            net, make, lambda text: self._pub.publish(to_ros(text)), self._log, p.hold_steps, p.forecast_wait_s
-        )
+        self._matched = p.min_command_subscribers == 0
+        self.service = CommandService(net, make, self._publish, self._log, p.hold_steps, p.forecast_wait_s)
         self.create_subscription(String, STATE_TOPIC, self._on_state, qos_profile(STATE_TOPIC))
         self.create_subscription(String, FORECAST_TOPIC, self._on_forecast, qos_profile(FORECAST_TOPIC))
         self.rejected = 0
@@ -74,6 +79,19 @@ class CoordinatorNode(Node):
             f"network {net.name!r}, strategy {p.strategy}, horizon {p.horizon}, control period "
             f"{p.control_period}, solver {p.solver_route}; problem built in {self.service.coord.build_time_s:.2f} s"
         )
+
+    def _publish(self, text: str) -> None:
+        """Publish a command (on the solve thread); the first waits until the subscribers have matched."""
+        if not self._matched:
+            deadline = time.monotonic() + self.p.startup_timeout_s
+            while self._pub.get_subscription_count() < self.p.min_command_subscribers and time.monotonic() < deadline:
+                time.sleep(MATCH_POLL_S)
+            count = self._pub.get_subscription_count()
+            if count < self.p.min_command_subscribers:
+                self.get_logger().warning(f"{COMMAND_TOPIC}: {count} of {self.p.min_command_subscribers} subscribers "
+                                          f"matched after {self.p.startup_timeout_s:g} s; sending anyway")
+            self._matched = True
+        self._pub.publish(to_ros(text))
 
     def _log(self, level: str, text: str) -> None:
         logger = self.get_logger()
