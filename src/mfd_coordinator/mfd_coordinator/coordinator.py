@@ -106,8 +106,7 @@ class Coordinator:
         except ValueError as err:  # a plan that cannot be turned into a valid command is a failure
             st.solver_status = f"bad plan: {err}"
             return None, st
-        predicted = flows["n"] @ self.cpb.layout.layer_region.T
-        return Plan(state.step, cmds, res.objective, res.status, predicted, flows), st
+        return Plan(state.step, cmds, res.objective, res.status, cmds.predicted, flows), st
 
     def _time_limit(self, step: int) -> float | None:
         """None (the solver's limit) while a plan covers `step`; else at least one sampling interval.

@@ -111,15 +111,17 @@ class PlannedCommands(Sequence):
     """
 
     def __init__(self, net: Network, lay: Layout, flows: dict, basis: dict, execution: str, admit_all: bool,
-                 after: np.ndarray | None = None):
+                 predicted: np.ndarray | None = None, guard: bool = True):
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
         self.net = net
         self._lay = lay
         self._flows = flows  # per step, flat LP layouts
         self._basis = basis  # predicted state at the start of each step: n (R,D,G), buffer, queue, demand
-        # (steps, R) vehicles per region the plan predicts after each step; None: later steps unguarded
-        self._after = after
+        # (steps, R) vehicles per region the plan predicts after each step
+        self.predicted = predicted
+        # a later step against a measured state fills no region beyond `predicted`
+        self._guard = guard and predicted is not None
         self.execution = execution
         self._admit_all = admit_all
         self._cache: dict[int, PlantCommand] = {}
@@ -153,7 +155,7 @@ class PlannedCommands(Sequence):
             if j not in self._cache:
                 self._cache[j] = self._build(j, {k: v[j] for k, v in self._basis.items()})
             cmd = self._cache[j]
-        if j > 0 and state is not None and self._after is not None:
+        if j > 0 and state is not None and self._guard:
             return self._no_fuller_than_planned(cmd, j, state)
         return cmd
 
@@ -178,7 +180,7 @@ class PlannedCommands(Sequence):
         in_r = np.bincount(dst, crossing, lay.R)
         np.add.at(in_r, net.origins, (available * cmd.admission).sum(axis=(1, 2)))
         released_r = state.release[..., 0].sum(axis=(1, 2))
-        room = np.maximum(self._after[j] - (state.n.sum(axis=(1, 2)) - out_r + released_r), 0.0)
+        room = np.maximum(self.predicted[j] - (state.n.sum(axis=(1, 2)) - out_r + released_r), 0.0)
         cut = in_r > room + ZERO_FLOW
         if not cut.any():
             return cmd
@@ -280,8 +282,8 @@ def planned_commands(
         "queue": np.vstack([params.queue0[None], values["queue"][: steps - 1]]),
         "demand": params.demand[:steps],
     }
-    after = np.maximum(values["n"][:steps], 0.0) @ lay.layer_region.T if guard else None
-    cmds = PlannedCommands(net, lay, flows, basis, execution, admit_all, after)
+    predicted = np.maximum(values["n"][:steps], 0.0) @ lay.layer_region.T
+    cmds = PlannedCommands(net, lay, flows, basis, execution, admit_all, predicted, guard)
     cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
     return cmds
 
