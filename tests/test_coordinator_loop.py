@@ -66,10 +66,10 @@ class Recording(Coordinator):
 
         self.lp.solve = capture
 
-    def command(self, state, forecast):
-        cmd = super().command(state, forecast)
-        self.seen.append((state.copy(), cmd, self.last_status))
-        return cmd
+    def step(self, state, forecast):
+        decision = super().step(state, forecast)
+        self.seen.append((state.copy(), decision.command, decision.report))
+        return decision
 
 
 def assert_clean(cmd, net):
@@ -122,7 +122,7 @@ def test_closed_loop_without_congestion_or_evs_all_strategies_take_the_same_time
     net = grid2(mean=600.0)
     totals = {}
     for strategy in STRATEGIES:
-        res = run_closed_loop(net, net.scenario("s"), strategy=strategy, horizon=6)
+        res = run_closed_loop(net, net.scenario("s"), ProblemSettings(horizon=6, strategy=strategy))
         assert {s.source for s in res.statuses} <= {"solve"}
         assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-9)
         assert res.metrics.max_density_veh_km < net.rho_c.min()
@@ -141,7 +141,7 @@ def busy_grid():
 
 
 def run_recorded(net, strategy, steps, horizon=6):
-    coord = Recording(net, strategy, horizon)
+    coord = Recording(net, ProblemSettings(horizon=horizon, strategy=strategy))
     res = run_closed_loop(net, net.scenario("s"), max_steps=steps, coordinator=coord)
     # the solver never failed: the LP is feasible from every measured state
     assert {s.source for s in res.statuses} == {"solve"}, [s.solver_status for s in res.statuses]
@@ -212,9 +212,10 @@ def drive(net, coord, steps, scenario_name="s"):
     out = []
     for _ in range(steps):
         before = coord.plan
-        cmd = coord.command(plant.state, demand_series(net, sc, plant.state.step, coord.horizon))
+        decision = coord.step(plant.state, demand_series(net, sc, plant.state.step, coord.horizon))
+        cmd = decision.command
         assert_clean(cmd, net)
-        out.append((coord.last_status, cmd, before))
+        out.append((decision.report, cmd, before))
         plant.step(cmd)
     return out
 
@@ -238,7 +239,7 @@ def test_failed_solves_use_the_previous_plan_then_the_default_command(monkeypatc
     net = grid2(groups=EVS, mean=3000.0)
     H = 3
     monkeypatch.setattr(LPSolver, "solve", failing_from({1, 2, 3, 4}))
-    coord = Coordinator(net, "proposed", H)
+    coord = Coordinator(net, ProblemSettings(horizon=H))
     log = drive(net, coord, 7)
     sources = [st.source for st, _, _ in log]
     assert sources == ["solve", "fallback-plan", "fallback-plan", "default", "default", "solve", "solve"]
@@ -260,15 +261,16 @@ def test_real_time_limit_triggers_the_fallback_while_a_plan_lasts():
     # and gets a whole sampling interval: it succeeds, and the next falls back again
     net = load_network()
     sc = net.scenario("heavy")
-    coord = Coordinator(net, "proposed", 6)
+    coord = Coordinator(net, ProblemSettings(horizon=6))
     plant = Plant(net, sc)
     statuses = []
     for k in range(8):
         if k == 1:
             coord.lp.settings = SolverSettings(time_limit_s=1e-6)
-        cmd = coord.command(plant.state, demand_series(net, sc, plant.state.step, 6))
+        decision = coord.step(plant.state, demand_series(net, sc, plant.state.step, 6))
+        cmd = decision.command
         assert_clean(cmd, net)
-        statuses.append(coord.last_status)
+        statuses.append(decision.report)
         plant.step(cmd)
     assert [s.source for s in statuses] == ["solve"] + ["fallback-plan"] * 5 + ["solve", "fallback-plan"]
     assert all("time limit" in s.solver_status for i, s in enumerate(statuses) if i not in (0, 6))
@@ -280,7 +282,7 @@ def test_a_solve_with_no_plan_to_fall_back_on_gets_a_sampling_interval(route):
     # a 1 us limit from the start: the first solve still has T_s (nothing to fall
     # back on but the uncontrolled default), the next ones time out onto its plan
     net = grid2(groups=EVS, mean=3000.0)
-    res = run_closed_loop(net, net.scenario("s"), horizon=6, max_steps=4,
+    res = run_closed_loop(net, net.scenario("s"), ProblemSettings(horizon=6), max_steps=4,
                           solver=SolverSettings(route=route, time_limit_s=1e-6))
     assert [s.source for s in res.statuses] == ["solve"] + ["fallback-plan"] * 3
     assert all("time" in s.solver_status for s in res.statuses[1:])  # "time limit reached", "maxtime"
@@ -289,7 +291,7 @@ def test_a_solve_with_no_plan_to_fall_back_on_gets_a_sampling_interval(route):
 
 def test_solver_exception_and_nan_solution_never_reach_the_plant(monkeypatch):
     net = grid2(groups=EVS, mean=3000.0)
-    coord = Coordinator(net, "proposed", 4)
+    coord = Coordinator(net, ProblemSettings(horizon=4))
     real, real_highs = LPSolver.solve, LPSolver._solve_highs
     calls = [0]
 
@@ -319,7 +321,7 @@ def test_solver_exception_and_nan_solution_never_reach_the_plant(monkeypatch):
 def test_a_programming_error_in_a_solve_is_raised_not_fallen_back_on(monkeypatch):
     # a TypeError in our own code is a bug to see, not a solver status to fall back on
     net = grid2(groups=EVS, mean=3000.0)
-    coord = Coordinator(net, "proposed", 4)
+    coord = Coordinator(net, ProblemSettings(horizon=4))
 
     def typo(self, *args, **kwargs):
         return None + 1
@@ -327,14 +329,14 @@ def test_a_programming_error_in_a_solve_is_raised_not_fallen_back_on(monkeypatch
     monkeypatch.setattr(LPSolver, "_solve_highs", typo)
     plant = Plant(net, net.scenario("s"))
     with pytest.raises(TypeError):
-        coord.command(plant.state, demand_series(net, net.scenario("s"), 0, 4))
+        coord.step(plant.state, demand_series(net, net.scenario("s"), 0, 4))
 
 
 def test_infeasible_hard_problem_in_closed_loop_falls_back_to_default():
     # hard fulfilment on a horizon too short: EVs requesting entry in the horizon's
     # last step cannot reach a charger within it, so every solve is infeasible
     net = grid2(groups=EVS, mean=3000.0)
-    coord = Coordinator(net, problem=ProblemSettings(horizon=2, fulfilment="hard"))
+    coord = Coordinator(net, ProblemSettings(horizon=2, fulfilment="hard"))
     log = drive(net, coord, 4)
     assert [st.source for st, _, _ in log] == ["default"] * 4
     assert all("infeasible" in st.solver_status for st, _, _ in log)
@@ -343,7 +345,7 @@ def test_infeasible_hard_problem_in_closed_loop_falls_back_to_default():
 
 def test_control_period_holds_the_plan_between_solves():
     net = grid2(groups=EVS, mean=3000.0)
-    coord = Coordinator(net, "proposed", 5, control_period=3)
+    coord = Coordinator(net, ProblemSettings(horizon=5), control_period=3)
     log = drive(net, coord, 7)
     assert [st.source for st, _, _ in log] == ["solve", "plan", "plan", "solve", "plan", "plan", "solve"]
     plan0 = log[1][2]
@@ -354,14 +356,14 @@ def test_default_case_closed_loop_every_strategy_few_steps():
     # the library call on the default case: every strategy, a short horizon, a few steps
     net = load_network()
     for strategy in STRATEGIES:
-        res = run_closed_loop(net, net.scenario("heavy"), strategy=strategy, horizon=5, max_steps=4)
+        res = run_closed_loop(net, net.scenario("heavy"), ProblemSettings(horizon=5, strategy=strategy), max_steps=4)
         assert [s.source for s in res.statuses] == ["solve"] * 4
         assert res.metrics.conservation_max_rel_error < 1e-9
 
 
 def test_a_plan_builds_only_the_commands_that_are_used():
     net = grid2(groups=EVS, mean=3000.0)
-    coord = Coordinator(net, "proposed", 6, control_period=2)
+    coord = Coordinator(net, ProblemSettings(horizon=6), control_period=2)
     log = drive(net, coord, 4)
     assert [st.source for st, _, _ in log] == ["solve", "plan", "solve", "plan"]
     built = sorted(coord.plan.commands._cache)
@@ -374,7 +376,7 @@ def test_a_plan_builds_only_the_commands_that_are_used():
 
 def test_a_planned_step_that_cannot_be_made_valid_is_no_command(monkeypatch):
     net = grid2(groups=EVS, mean=3000.0)
-    coord = Coordinator(net, "proposed", 4)
+    coord = Coordinator(net, ProblemSettings(horizon=4))
     drive(net, coord, 1)
     plan = coord.plan
 
@@ -398,7 +400,7 @@ def test_no_ev_waits_in_a_queue_while_a_charger_of_its_region_is_free():
     base = net_dict([1], [], [1], [1], groups=groups, sampling_time_s=60, scenarios=scenario(600.0, end_min=20),
                     max_run_min=120, region={"chargers": 10.0, "queue": 5.0})
     net = network_from_dict(grid_network_dict(2, 2, origins=[1, 4], destinations=[2, 3], base=base))
-    res = run_closed_loop(net, net.scenario("s"), "proposed", horizon=12)
+    res = run_closed_loop(net, net.scenario("s"), ProblemSettings(horizon=12))
     assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-9)
     assert max(r.in_queues for r in res.records) > 0.5  # the stations do queue
     for rec in res.records:
@@ -413,7 +415,7 @@ def test_a_held_plan_executes_its_later_steps_against_the_predicted_state():
     from mfd_coordinator.coordinator import tracking_errors
 
     net = grid2(groups=EVS, mean=600.0, chargers=(5, 5, 5, 5))
-    res = run_closed_loop(net, net.scenario("s"), "proposed", horizon=6, control_period=3)
+    res = run_closed_loop(net, net.scenario("s"), ProblemSettings(horizon=6), control_period=3)
     err = tracking_errors(net, res.records, res.statuses)
     assert [s.source for s in res.statuses[:6]] == ["solve", "plan", "plan"] * 2
     assert np.isfinite(err).all() and err.max() <= 1e-6 * res.metrics.vehicles_requested
@@ -428,8 +430,8 @@ def test_runs_on_the_lp_model_follow_the_plans_own_prediction():
 
     net = grid2(groups=EVS, mean=900.0, chargers=(5, 5, 5, 5))
     sc = net.scenario("s")
-    model = run_on_lp_model(net, sc, "proposed", horizon=6)
-    plant = run_closed_loop(net, sc, "proposed", horizon=6)
+    model = run_on_lp_model(net, sc, ProblemSettings(horizon=6))
+    plant = run_closed_loop(net, sc, ProblemSettings(horizon=6))
     for res in (model, plant):
         assert res.metrics.conservation_max_rel_error <= 1e-9
         assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-9)

@@ -306,10 +306,10 @@ def test_lp_model_modes_and_measured_execution(config, tmp_path):
 def test_a_failed_run_is_reported_and_the_rest_still_written(config, tmp_path, monkeypatch, capsys):
     real = runs.run_closed_loop
 
-    def flaky(net, scenario, strategy, *a, **k):
-        if strategy == "sp" and scenario.name == "heavy":
+    def flaky(net, scenario, problem, *a, **k):
+        if problem.strategy == "sp" and scenario.name == "heavy":
             raise RuntimeError("boom")
-        return real(net, scenario, strategy, *a, **k)
+        return real(net, scenario, problem, *a, **k)
 
     monkeypatch.setattr(runs, "run_closed_loop", flaky)
     out = tmp_path / "fail"

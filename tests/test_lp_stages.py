@@ -83,13 +83,13 @@ def test_a_coarse_stage_moves_its_steps_worth_of_flow():
 
 def test_a_plan_on_stages_commands_only_its_one_step_stages():
     net, s = _one_region(90.0)
-    coord = Coordinator(net, horizon=12, fine_steps=4, coarse_step=4)
+    coord = Coordinator(net, ProblemSettings(horizon=12, fine_steps=4, coarse_step=4))
     assert len(coord.cpb.settings.stages) == 6
     plant = Plant(net, state=s)
-    coord.command(plant.state, np.zeros((12, 1, 1, 1)))
+    coord.step(plant.state, np.zeros((12, 1, 1, 1)))
     assert len(coord.plan.commands) == 4 and coord.plan.predicted_vehicles.shape == (4, 1)
     with pytest.raises(ValueError, match="control_period"):
-        Coordinator(net, horizon=12, control_period=5, fine_steps=4, coarse_step=4)
+        Coordinator(net, ProblemSettings(horizon=12, fine_steps=4, coarse_step=4), control_period=5)
 
 
 def test_closed_loop_on_stages_serves_every_vehicle_and_conserves_them():
@@ -97,7 +97,7 @@ def test_closed_loop_on_stages_serves_every_vehicle_and_conserves_them():
 
     net = uncongested_grid()
     sc = net.scenario(list(net.scenarios)[0])
-    res = run_closed_loop(net, sc, "proposed", horizon=16, fine_steps=6, coarse_step=5)
+    res = run_closed_loop(net, sc, ProblemSettings(horizon=16, fine_steps=6, coarse_step=5))
     assert res.metrics.vehicles_exited == pytest.approx(res.metrics.vehicles_requested, rel=1e-6)
     assert res.metrics.conservation_max_rel_error < 1e-9
     assert all(st.source == "solve" for st in res.statuses)

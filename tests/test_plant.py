@@ -736,7 +736,7 @@ def test_run_plant_stops_when_every_vehicle_has_exited():
 def test_run_plant_max_steps_and_callback():
     net = load_network()
     seen = []
-    records, m, plant = run_plant(net, net.scenario("light"), max_steps=5, on_step=seen.append)
+    records, m, plant = run_plant(net, net.scenario("light"), max_steps=5, on_step=lambda rec, _: seen.append(rec))
     assert len(records) == 5 and seen == records and plant.state.step == 5
 
 

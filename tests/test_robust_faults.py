@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mfd_coordinator.coordinator import run_closed_loop
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.tools import robustness as rb
 from mfd_sim.network import load_network
 
@@ -36,7 +37,7 @@ LONG_FAULT_BOUND_PCT = 100.0  # solves failing for longer than a plan lasts (H +
 def setup(tmp_path_factory):
     path = rb.write_network(rb.small_network_dict(3), tmp_path_factory.mktemp("faults"))
     net = load_network(path)
-    return rb.Setup(net, path, H, run_closed_loop(net, net.scenario(), horizon=H))
+    return rb.Setup(net, path, H, run_closed_loop(net, net.scenario(), ProblemSettings(horizon=H)))
 
 
 def assert_sound(rep: rb.RunReport, bound_pct: float):
@@ -154,7 +155,7 @@ def test_robustness_command_refuses_bad_options(capsys):
 def coordinator(setup):
     from mfd_coordinator.coordinator import Coordinator
 
-    coord = Coordinator(setup.net, horizon=H)
+    coord = Coordinator(setup.net, ProblemSettings(horizon=H))
     return coord, coord.lp.solve
 
 
@@ -187,7 +188,7 @@ def test_whatever_the_solver_returns_the_plant_applies_bounded_shares(setup, coo
     coord.lp.solve = garbage
     for _ in range(4):
         k = plant.state.step
-        cmd = coord.command(plant.state, demand_series(net, sc, k, H))
+        cmd = coord.step(plant.state, demand_series(net, sc, k, H)).command
         validate_command(net, cmd)
         for a in cmd.arrays():
             assert np.isfinite(a).all() and (a >= 0).all() and (a <= 1).all()

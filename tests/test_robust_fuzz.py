@@ -36,6 +36,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mfd_coordinator.coordinator import Coordinator
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 from mfd_coordinator.tools.robustness import small_network_dict, write_network
 from mfd_msgs_py import (
@@ -589,7 +590,7 @@ class CoordRig:
                                    qos_profile(COMMAND_TOPIC))
         assert self.ros.spin_until(lambda: all(p.get_subscription_count() == 1 for p in self.pubs.values()), SPIN_S)
         self.plant = Plant(net, self.sc)
-        self.ref = Coordinator(net, horizon=H)
+        self.ref = Coordinator(net, ProblemSettings(horizon=H))
         self.answer()
 
     def texts(self):
@@ -606,7 +607,7 @@ class CoordRig:
         self.pubs[STATE_TOPIC].publish(self.String(data=state))
         assert self.ros.spin_until(lambda: len(self.commands) > n, 30.0), f"no answer to state {k}"
         got = decode_command(self.commands[-1], self.dims)
-        want = self.ref.command(self.plant.state, demand_series(self.net, self.sc, k, H))
+        want = self.ref.step(self.plant.state, demand_series(self.net, self.sc, k, H)).command
         assert got.valid_from_step == k and got.status == "optimal"
         for name in ("admission", "route", "charge", "exit", "queue_release"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)

@@ -11,6 +11,7 @@ from mfd_coordinator.bags.evaluate import decode_run, recorded_metrics, rerun_co
 from mfd_coordinator.bags.recorder_node import RecorderNode
 from mfd_coordinator.bags.storage import read_bag
 from mfd_coordinator.coordinator import Coordinator, run_closed_loop
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.ros import coordinator_node
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 from mfd_msgs_py import (
@@ -60,7 +61,7 @@ def _run(ros, sim):
 
 @pytest.fixture(scope="module")
 def reference():
-    return run_closed_loop(NET, NET.scenario(), horizon=H, max_steps=N)
+    return run_closed_loop(NET, NET.scenario(), ProblemSettings(horizon=H), max_steps=N)
 
 
 @pytest.fixture
@@ -195,9 +196,9 @@ def test_a_slow_solve_does_not_starve_the_executor(ros, tmp_path, monkeypatch, r
     """Solves of 0.3 s each: the executor keeps serving timers meanwhile, and the plant still gets every command."""
 
     class Slow(Coordinator):
-        def command(self, state, forecast):
+        def step(self, state, forecast):
             time.sleep(0.3)
-            return super().command(state, forecast)
+            return super().step(state, forecast)
 
     monkeypatch.setattr(coordinator_node, "Coordinator", Slow)
     sim, coord, _ = _suite(ros, tmp_path, record=False)

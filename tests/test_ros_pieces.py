@@ -9,6 +9,7 @@ import pytest
 
 from mfd_coordinator.bags.storage import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
 from mfd_coordinator.coordinator import Coordinator, StepStatus, run_closed_loop
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.ros.command_service import CommandService, status_text
 from mfd_msgs_py import (
     COMMAND_TOPIC,
@@ -70,13 +71,13 @@ def test_session_driven_by_messages_equals_the_closed_loop():
     """Texts both ways, as over DDS: the trajectory is the ROS-free closed loop's, exactly."""
     steps = 6
     sc = NET.scenario()
-    ref = run_closed_loop(NET, sc, horizon=H, max_steps=steps)
+    ref = run_closed_loop(NET, sc, ProblemSettings(horizon=H), max_steps=steps)
     sess = SimSession(NET, sc, max_steps=steps, forecast_steps=H)
-    coord = Coordinator(NET, horizon=H)
+    coord = Coordinator(NET, ProblemSettings(horizon=H))
     while not sess.done:
         state = state_from_msg(decode_state(sess.state_text(), DIMS))
         forecast = decode_forecast(sess.forecast_text(), DIMS).demand
-        cmd = coord.command(state, forecast)
+        cmd = coord.step(state, forecast).command
         sess.offer_command(_cmd_text(cmd, state.step))
         assert sess.has_fresh_command()
         assert sess.advance().source == "fresh"
@@ -116,7 +117,7 @@ def _service(make=None, **kw):
     made = []
 
     def factory():
-        c = (make or (lambda: Coordinator(NET, horizon=H)))()
+        c = (make or (lambda: Coordinator(NET, ProblemSettings(horizon=H))))()
         made.append(c)
         return c
 
@@ -176,10 +177,10 @@ def test_service_repeats_itself_restarts_and_keeps_the_last_plan():
 
 def test_service_survives_a_coordinator_that_raises():
     class Broken(Coordinator):
-        def command(self, state, forecast):
+        def step(self, state, forecast):
             raise RuntimeError("boom")
 
-    svc, _, _ = _service(make=lambda: Broken(NET, horizon=H))
+    svc, _, _ = _service(make=lambda: Broken(NET, ProblemSettings(horizon=H)))
     state = state_from_msg(decode_state(_state_text(0)[0], DIMS))
     assert svc.respond(state, demand_series(NET, NET.scenario(), 0, H)) is None
     assert any(level == "error" and "boom" in t for level, t in svc.log.lines)

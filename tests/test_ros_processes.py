@@ -12,6 +12,7 @@ import pytest
 from mfd_coordinator.bags.evaluate import decode_run
 from mfd_coordinator.bags.storage import read_bag
 from mfd_coordinator.coordinator import run_closed_loop
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_sim.messages import dims_of
 from mfd_sim.network import load_network
 from ros_harness import fresh_domain_id, ros_env
@@ -52,7 +53,7 @@ def test_suite_runs_three_processes_and_records_the_run(suite_run):
 
 def test_suite_trajectory_equals_the_closed_loop(suite_run):
     _, out = suite_run
-    ref = run_closed_loop(NET, NET.scenario(), horizon=H, max_steps=N)
+    ref = run_closed_loop(NET, NET.scenario(), ProblemSettings(horizon=H), max_steps=N)
     run = decode_run(read_bag(out / "bag"), dims_of(NET))
     for k, rec in enumerate(ref.records):
         got = run.metrics[k]

@@ -1,6 +1,6 @@
 """The rolling-horizon coordinator and the open-loop / closed-loop runs.
 
-`Coordinator.command(state, forecast)` is what a control loop calls every
+`Coordinator.step(state, forecast)` is what a control loop calls every
 step.  Every `control_period` steps (or when it has no usable plan) it
 re-solves the LP from the measured state and returns the plan's first
 command; in between it returns the next command of the current plan.
@@ -8,7 +8,11 @@ command; in between it returns the next command of the current plan.
 Solver failure (infeasible, numerical trouble, time limit, a solver error) never
 raises: the coordinator keeps the previous plan and returns its next step
 ("previous plan shifted one step") while that plan lasts, then the plant's
-default command.  `Coordinator.last_status` tells the caller which happened.
+default command.  The `StepStatus` returned with each command tells the
+caller which happened.
+
+The runs here go through `mfd_sim.runner.run`, the one run loop, with the
+coordinator as its controller (`controller`).
 """
 
 from __future__ import annotations
@@ -20,14 +24,14 @@ import numpy as np
 
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, planned_commands
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings, build_problem
+from mfd_coordinator.lp.problem import ProblemSettings, build_problem
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
-from mfd_sim.command import PlantCommand, default_command
-from mfd_sim.metrics import RunMetrics, summarise
+from mfd_sim.command import default_command
+from mfd_sim.metrics import RunMetrics
 from mfd_sim.model import demand_series
 from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
-from mfd_sim.runner import run_is_over
+from mfd_sim.runner import Decision, RunTrace, run
 
 
 @dataclass
@@ -45,34 +49,38 @@ class StepStatus:
 
 
 class Coordinator:
+    """The rolling-horizon (or open-loop) coordinator of one network.
+
+    `problem` fixes the LP (horizon, strategy, stages, fulfilment), `solver`
+    how it is solved.  `control_period` M: re-solve every M steps and execute
+    the plan in between; None: open loop, one solve at the first step, its
+    plan executed to its end, then the plant's default command.  `execution`:
+    the basis of a held plan's shares (`lp/plan.py`), its predicted states or
+    the measured ones.  `step(state, forecast)` is what a control loop calls
+    every step.
+    """
+
     def __init__(
         self,
         net: Network,
-        strategy: str = "proposed",
-        horizon: int = DEFAULT_HORIZON,
-        control_period: int = 1,
-        solver: SolverSettings | None = None,
         problem: ProblemSettings | None = None,
+        solver: SolverSettings | None = None,
+        control_period: int | None = 1,
         execution: str = "predicted",
-        fine_steps: int | None = None,
-        coarse_step: int = 1,
     ):
-        """`fine_steps`, `coarse_step`: the LP's stages (`ProblemSettings`), when `problem` is not given."""
-        if control_period < 1:
-            raise ValueError(f"control_period: must be a positive whole number of steps, got {control_period!r}")
         self.net = net
-        self.settings = problem or ProblemSettings(
-            horizon=horizon, strategy=strategy, fine_steps=fine_steps, coarse_step=coarse_step
-        )
-        if control_period > self.settings.plan_steps:
-            raise ValueError(
-                f"control_period: {control_period} steps, more than the plan's {self.settings.plan_steps} one-step "
-                "stages (fine_steps): a held plan can only execute one-step stages"
-            )
+        self.settings = problem or ProblemSettings()
+        if control_period is not None:
+            if control_period < 1:
+                raise ValueError(f"control_period: must be a positive whole number of steps, got {control_period!r}")
+            if control_period > self.settings.plan_steps:
+                raise ValueError(
+                    f"control_period: {control_period} steps, more than the plan's {self.settings.plan_steps} "
+                    "one-step stages (fine_steps): a held plan can only execute one-step stages"
+                )
         self.control_period = control_period
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
-        # the basis of a held plan's shares (plan.py): its predicted states or the measured ones
         self.execution = execution
         t = time.perf_counter()
         self.cpb = build_problem(net, self.settings)
@@ -81,7 +89,6 @@ class Coordinator:
         self.plan: Plan | None = None
         self._default = default_command(net)
         self._last_solve_step: int | None = None
-        self.last_status: StepStatus | None = None
 
     @property
     def horizon(self) -> int:
@@ -120,30 +127,56 @@ class Coordinator:
             return None
         return max(self.lp.settings.time_limit_s, self.net.sampling_time_s)
 
-    def command(self, state: PlantState, forecast: np.ndarray) -> PlantCommand:
-        due = (
-            self.plan is None
-            or self._last_solve_step is None
-            or state.step - self._last_solve_step >= self.control_period
-        )
-        # a plan's command is built only when it is applied (or fallen back on)
-        held = None if due else self.plan.command_at(state.step, state)
-        if held is not None:
-            self.last_status = StepStatus(state.step, "plan", predicted=self.plan.predicted_at(state.step))
-            return held
+    def _due(self, step: int) -> bool:
+        if self._last_solve_step is None:
+            return True
+        if self.control_period is None:  # open loop: one solve
+            return False
+        return self.plan is None or step - self._last_solve_step >= self.control_period
+
+    def _held(self, state: PlantState, source: str) -> Decision | None:
+        """The plan in force's command for this step, reported as `source`; None if it has none."""
+        held = self.plan.command_at(state.step, state) if self.plan is not None else None
+        if held is None:
+            return None
+        return Decision(held, StepStatus(state.step, source, predicted=self.plan.predicted_at(state.step)))
+
+    def step(self, state: PlantState, forecast: np.ndarray) -> Decision:
+        """This step's command and its `StepStatus` (a new plan's first step, a held plan's, a fallback).
+
+        `forecast`: the demand from `state.step` over the horizon
+        (`mfd_sim.model.demand_series`).  Solver failure never raises: the
+        previous plan's next step while it lasts ("fallback-plan"), then the
+        default command ("default").
+        """
+        if not self._due(state.step):
+            held = self._held(state, "plan")
+            if held is not None:
+                return held
+            if self.control_period is None:  # the open-loop plan has ended
+                return Decision(self._default, StepStatus(state.step, "after-plan"))
         plan, st = self.solve(state, forecast)
         self._last_solve_step = state.step
         if plan is not None:
             self.plan = plan
             st.predicted = plan.predicted_at(state.step)
-            self.last_status = st
-            return plan.commands[0]
-        held = self.plan.command_at(state.step, state) if self.plan is not None else None
-        st.source = "fallback-plan" if held is not None else "default"
+            return Decision(plan.commands[0], st)
+        held = self._held(state, "fallback-plan")
         if held is not None:
-            st.predicted = self.plan.predicted_at(state.step)
-        self.last_status = st
-        return held if held is not None else self._default
+            st.source, st.predicted = "fallback-plan", held.report.predicted
+            held.report = st  # the failed solve's status, so the reason stays visible
+            return held
+        st.source = "default"
+        return Decision(self._default, st)
+
+
+def controller(coord: Coordinator, scenario: Scenario):
+    """`coord` as `mfd_sim.runner.run`'s controller, forecasting the scenario's demand exactly."""
+
+    def decide(state: PlantState) -> Decision:
+        return coord.step(state, demand_series(coord.net, scenario, state.step, coord.horizon))
+
+    return decide
 
 
 @dataclass
@@ -174,51 +207,31 @@ def _solve_times(statuses):
     return np.array([s.solve_time_s + s.setup_time_s for s in statuses if s.source not in ("plan", "after-plan")])
 
 
+def result_of(trace: RunTrace, coord: Coordinator) -> ClosedLoopResult:
+    """A coordinated run's trace with its metrics and solve times."""
+    return ClosedLoopResult(trace.records, trace.metrics, trace.reports, trace.final_state, coord.build_time_s,
+                            _solve_times(trace.reports))
+
+
 def run_closed_loop(
     net: Network,
     scenario: Scenario,
-    strategy: str = "proposed",
-    horizon: int = DEFAULT_HORIZON,
-    control_period: int = 1,
+    problem: ProblemSettings | None = None,
     solver: SolverSettings | None = None,
+    control_period: int = 1,
+    execution: str = "predicted",
     max_steps: int | None = None,
     on_step=None,
     coordinator: Coordinator | None = None,
-    execution: str = "predicted",
-    fine_steps: int | None = None,
-    coarse_step: int = 1,
 ) -> ClosedLoopResult:
     """Rolling horizon on the plant: measure, solve every `control_period` steps, apply.
 
-    `execution`: the basis of a held plan's shares (`plan.py`), its predicted
-    states or the measured ones. `fine_steps`, `coarse_step`: the LP's stages.
+    From an empty network until every vehicle has exited (or `max_steps`);
+    `on_step(record, status)` after every step.  `coordinator`, if given,
+    replaces the one built from the settings.
     """
-    coord = coordinator or Coordinator(net, strategy, horizon, control_period, solver, execution=execution,
-                                       fine_steps=fine_steps, coarse_step=coarse_step)
-    return control_loop(net, scenario, coord, net.max_steps if max_steps is None else max_steps, on_step)
-
-
-def control_loop(net: Network, scenario: Scenario, coord: Coordinator, limit: int, on_step=None,
-                 advance=None) -> ClosedLoopResult:
-    """Measure, ask `coord` for a command, advance, until the run is over or `limit` steps.
-
-    `advance(plant, command, coord) -> StepRecord` moves the state on; by
-    default the plant applies the command (`lp_model` advances on the LP's
-    own prediction instead).
-    """
-    plant = Plant(net, scenario)
-    records, statuses = [], []
-    while plant.state.step < limit and not run_is_over(net, scenario, plant.state):
-        forecast = demand_series(net, scenario, plant.state.step, coord.horizon)
-        cmd = coord.command(plant.state, forecast)
-        rec = plant.step(cmd) if advance is None else advance(plant, cmd, coord)
-        records.append(rec)
-        statuses.append(coord.last_status)
-        if on_step is not None:
-            on_step(rec, coord.last_status)
-    return ClosedLoopResult(
-        records, summarise(net, records), statuses, plant.state, coord.build_time_s, _solve_times(statuses)
-    )
+    coord = coordinator or Coordinator(net, problem, solver, control_period, execution)
+    return result_of(run(Plant(net, scenario), controller(coord, scenario), max_steps, on_step), coord)
 
 
 def run_open_loop(
@@ -227,39 +240,14 @@ def run_open_loop(
     strategy: str = "proposed",
     horizon: int | None = None,
     solver: SolverSettings | None = None,
-    fulfilment: str = "hard",
     on_step=None,
 ) -> ClosedLoopResult:
-    """One solve over the whole run (demand known), its plan executed on the plant.
+    """One solve over the whole run (demand known, hard EV fulfilment), its plan executed on the plant.
 
-    `horizon` defaults to the run length `max_run_min`; with `fulfilment="hard"`
-    every EV that requested entry must be connected by the end (eq. C_fulfillment).
-    After the plan ends the plant gets its default command.  `on_step(record,
-    status)`, if given, is called after every plant step; `status` is the
-    solve's status on the first step and None after it.
+    `horizon` defaults to the run length `max_run_min`: every EV that
+    requested entry must be connected by its end (eq. C_fulfillment).  After
+    the plan ends the plant gets its default command.
     """
-    H = horizon or net.max_steps
-    problem = ProblemSettings(horizon=H, strategy=strategy, fulfilment=fulfilment)
-    coord = Coordinator(net, solver=solver, problem=problem)
-    coord.control_period = H + 1
-    plant = Plant(net, scenario)
-    forecast = demand_series(net, scenario, 0, H)
-    plan, st = coord.solve(plant.state, forecast)
-    statuses = []
-    records = []
-    while plant.state.step < net.max_steps and not run_is_over(net, scenario, plant.state):
-        k = plant.state.step
-        cmd = plan.command_at(k, plant.state) if plan is not None else None
-        records.append(plant.step(cmd))
-        # the one solve's status first, then one per executed step of its plan
-        statuses.append(st if k == 0 else StepStatus(k, "plan" if cmd is not None else "after-plan"))
-        statuses[-1].predicted = plan.predicted_at(k) if plan is not None else None
-        if on_step is not None:
-            on_step(records[-1], st if len(records) == 1 else None)
-    if not statuses:
-        statuses = [st]
-    if plan is None:
-        statuses[0].source = "default"
-    return ClosedLoopResult(
-        records, summarise(net, records), statuses, plant.state, coord.build_time_s, _solve_times(statuses)
-    )
+    problem = ProblemSettings(horizon=horizon or net.max_steps, strategy=strategy, fulfilment="hard")
+    coord = Coordinator(net, problem, solver, control_period=None)
+    return result_of(run(Plant(net, scenario), controller(coord, scenario), None, on_step), coord)

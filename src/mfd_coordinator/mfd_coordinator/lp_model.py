@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, control_loop
+from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, controller, result_of
 from mfd_coordinator.lp.plan import Plan
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
+from mfd_sim.command import PlantCommand
 from mfd_sim.model import region_density, sending_flow
 from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
+from mfd_sim.runner import run
 
 
 def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarray) -> tuple[PlantState, StepRecord]:
@@ -86,32 +88,44 @@ def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarr
     return new, rec
 
 
-def _advance_on_model(plant: Plant, cmd, coord: Coordinator) -> StepRecord:
-    """The plan's prediction for the step becomes the state; no plan: the plant decides."""
-    k, plan, st = plant.state.step, coord.plan, coord.last_status
-    if st.source == "default" or plan is None or plan.command_at(k) is None:
-        return plant.step(cmd)
-    plant.state, rec = predicted_step(plant.net, plan, plant.state, plant.demand(k))
-    st.predicted = rec.density * plant.net.length_km
-    return rec
+class LPModelPlant:
+    """Steps on the LP's own model: each step's state is the one the coordinator's plan in force predicted.
+
+    A step without a plan (a failed solve with nothing to fall back on, or an
+    ended open-loop plan) is left to the plant under the command it is given.
+    """
+
+    def __init__(self, net: Network, scenario: Scenario, coord: Coordinator):
+        self.net, self.scenario, self.coord = net, scenario, coord
+        self._plant = Plant(net, scenario)
+
+    @property
+    def state(self) -> PlantState:
+        return self._plant.state
+
+    def step(self, command: PlantCommand | None = None) -> StepRecord:
+        k, plan = self.state.step, self.coord.plan
+        if plan is None or plan.command_at(k) is None:
+            return self._plant.step(command)
+        self._plant.state, rec = predicted_step(self.net, plan, self.state, self._plant.demand(k))
+        return rec
+
+
+def _run_on_model(net: Network, scenario: Scenario, coord: Coordinator, max_steps, on_step) -> ClosedLoopResult:
+    return result_of(run(LPModelPlant(net, scenario, coord), controller(coord, scenario), max_steps, on_step), coord)
 
 
 def run_on_lp_model(
     net: Network,
     scenario: Scenario,
-    strategy: str = "proposed",
-    horizon: int = DEFAULT_HORIZON,
-    control_period: int = 1,
+    problem: ProblemSettings | None = None,
     solver: SolverSettings | None = None,
+    control_period: int = 1,
     max_steps: int | None = None,
     on_step=None,
-    fine_steps: int | None = None,
-    coarse_step: int = 1,
 ) -> ClosedLoopResult:
     """Rolling horizon on the LP's own model: each step's state is the plan's prediction."""
-    coord = Coordinator(net, strategy, horizon, control_period, solver, fine_steps=fine_steps, coarse_step=coarse_step)
-    limit = net.max_steps if max_steps is None else max_steps
-    return control_loop(net, scenario, coord, limit, on_step, advance=_advance_on_model)
+    return _run_on_model(net, scenario, Coordinator(net, problem, solver, control_period), max_steps, on_step)
 
 
 def run_open_loop_on_lp_model(
@@ -122,8 +136,7 @@ def run_open_loop_on_lp_model(
     solver: SolverSettings | None = None,
     on_step=None,
 ) -> ClosedLoopResult:
-    """The open-loop plan's own trajectory (one solve, demand known, hard fulfilment)."""
+    """The open-loop plan's own trajectory (one solve, demand known, hard fulfilment), to the plan's end."""
     H = horizon or net.max_steps
-    coord = Coordinator(net, solver=solver, problem=ProblemSettings(horizon=H, strategy=strategy, fulfilment="hard"))
-    coord.control_period = H + 1
-    return control_loop(net, scenario, coord, min(H, net.max_steps), on_step, advance=_advance_on_model)
+    coord = Coordinator(net, ProblemSettings(horizon=H, strategy=strategy, fulfilment="hard"), solver, None)
+    return _run_on_model(net, scenario, coord, min(H, net.max_steps), on_step)

@@ -1,15 +1,19 @@
-"""Run the plant to the end under a controller (a callable state -> command)."""
+"""The run loop: a plant stepped to the end of its run under a controller.
+
+Every ROS-free run (the closed and the open loop, on the plant or on the LP's
+own model, the benchmark, the fault runs) goes through `run`, so they share
+one stopping rule and one record of what the controller decided.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
 
 from .command import PlantCommand
 from .metrics import RunMetrics, summarise
 from .network import Network, Scenario
 from .plant import Plant, PlantState, StepRecord
-
-Controller = Callable[[PlantState], "PlantCommand | None"]
 
 EXITED_RTOL = 1e-6  # vehicles left, relative to those that requested entry, counted as none
 
@@ -27,21 +31,74 @@ def run_is_over(net: Network, scenario: Scenario, state: PlantState) -> bool:
     return demand_over and everyone_exited(state.vehicles_present(), state.requested)
 
 
+@dataclass
+class Decision:
+    """A controller's answer for one step."""
+
+    command: PlantCommand | None = None  # None: the plant's default command (no control)
+    report: Any = None  # the controller's account of the step, kept per step (the coordinator's StepStatus)
+
+
+Controller = Callable[[PlantState], Decision]
+
+
+class Steppable(Protocol):
+    """What `run` steps: the plant, or anything that advances a `PlantState` like it."""
+
+    net: Network
+    scenario: Scenario
+    state: PlantState
+
+    def step(self, command: PlantCommand | None = None) -> StepRecord: ...
+
+
+@dataclass
+class RunTrace:
+    """One run, step by step: the plant's records and the controller's reports."""
+
+    net: Network
+    records: list[StepRecord] = field(default_factory=list)
+    reports: list = field(default_factory=list)
+    final_state: PlantState | None = None
+
+    @property
+    def metrics(self) -> RunMetrics:
+        return summarise(self.net, self.records)
+
+
+def run(
+    plant: Steppable,
+    controller: Controller | None = None,
+    max_steps: int | None = None,
+    on_step: Callable[[StepRecord, Any], None] | None = None,
+) -> RunTrace:
+    """Ask `controller` for each step's command and step `plant`, until `run_is_over` or `max_steps`.
+
+    No controller: the plant's default command every step.  `on_step(record,
+    report)` is called after every step.
+    """
+    net = plant.net
+    limit = net.max_steps if max_steps is None else max_steps
+    trace = RunTrace(net)
+    while plant.state.step < limit and not run_is_over(net, plant.scenario, plant.state):
+        decision = controller(plant.state) if controller is not None else Decision()
+        rec = plant.step(decision.command)
+        trace.records.append(rec)
+        trace.reports.append(decision.report)
+        if on_step is not None:
+            on_step(rec, decision.report)
+    trace.final_state = plant.state
+    return trace
+
+
 def run_plant(
     net: Network,
     scenario: Scenario,
     controller: Controller | None = None,
     max_steps: int | None = None,
-    on_step: Callable[[StepRecord], None] | None = None,
+    on_step: Callable[[StepRecord, Any], None] | None = None,
 ) -> tuple[list[StepRecord], RunMetrics, Plant]:
-    """Step the plant until `run_is_over` (or `max_steps`), asking `controller` each step."""
+    """`run` on a new plant from an empty network; returns its records, metrics and the plant."""
     plant = Plant(net, scenario)
-    records: list[StepRecord] = []
-    limit = net.max_steps if max_steps is None else max_steps
-    while plant.state.step < limit and not run_is_over(net, scenario, plant.state):
-        cmd = controller(plant.state) if controller is not None else None
-        rec = plant.step(cmd)
-        records.append(rec)
-        if on_step is not None:
-            on_step(rec)
-    return records, summarise(net, records), plant
+    trace = run(plant, controller, max_steps, on_step)
+    return trace.records, trace.metrics, plant

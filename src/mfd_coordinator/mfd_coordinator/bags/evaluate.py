@@ -18,6 +18,7 @@ import numpy as np
 
 from mfd_coordinator.bags.storage import Bag
 from mfd_coordinator.coordinator import Coordinator
+from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_coordinator.ros.command_service import covering_forecast, status_text
 from mfd_msgs_py import (
@@ -199,14 +200,14 @@ def rerun_coordinator(
     first = next(iter(run.commands.values()), None)
     strategy = strategy or (first.strategy if first is not None else "proposed")
     horizon = horizon or (first.horizon if first is not None else 60)
-    coord = Coordinator(net, strategy, horizon, control_period, solver)
+    coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=strategy), solver, control_period)
     out = CommandComparison()
     for k in sorted(run.states):
         forecast = covering_forecast(((f.start_step, f.demand) for f in run.forecasts), k)  # as the node picks it
         if forecast is None:
             out.no_forecast.append(k)
             continue
-        new = coord.command(state_from_msg(run.states[k]), forecast)
+        new = coord.step(state_from_msg(run.states[k]), forecast).command
         rec = run.commands.get(k)
         if rec is None:
             out.missing_recorded.append(k)

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from mfd_coordinator.coordinator import run_closed_loop, run_open_loop, tracking_errors
 from mfd_coordinator.experiments.outputs import FAILED_SOURCES, run_key, tracking_columns
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
 from mfd_sim.network import Network
@@ -88,28 +88,18 @@ def _solver_settings(spec: RunSpec) -> SolverSettings:
     return SolverSettings(**kw)
 
 
-def _step_arrays(mode: str, statuses: list, steps: int, horizon: int) -> dict:
+def _step_arrays(statuses: list, steps: int) -> dict:
     """Per-step solver columns aligned with the plant records."""
     solved = np.zeros(steps, dtype=bool)
     times = np.zeros(steps)
     source = np.full(steps, "plan", dtype=object)
     status = np.full(steps, "", dtype=object)
     method = np.full(steps, "", dtype=object)
-    if mode.startswith("mpc"):
-        for i, st in enumerate(statuses[:steps]):
-            source[i] = st.source
-            status[i] = st.solver_status
-            method[i] = st.method
-            if st.source != "plan":
-                solved[i] = True
-                times[i] = st.solve_time_s + st.setup_time_s
-    elif steps:
-        st = statuses[0]  # the one solve, made before step 0
-        solved[0], times[0], source[0], status[0] = True, st.solve_time_s + st.setup_time_s, st.source, st.solver_status
-        method[0] = st.method
-        source[min(horizon, steps):] = "after-plan"  # past the planned horizon: the plant's default command
-        if st.source == "default":  # the solve failed: the default command throughout
-            source[1:] = "default"
+    for i, st in enumerate(statuses[:steps]):
+        source[i], status[i], method[i] = st.source, st.solver_status, st.method
+        if st.source not in ("plan", "after-plan"):
+            solved[i] = True
+            times[i] = st.solve_time_s + st.setup_time_s
     return {"solved": solved, "solve_time_s": times, "source": source.astype(str), "solver_status": status.astype(str),
             "solve_method": method.astype(str)}
 
@@ -126,24 +116,24 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     report("start", total=limit)
 
     def on_step(rec, st):
-        solved = st is not None and st.source != "plan"
+        solved = st.source not in ("plan", "after-plan")
         report(
             "step",
             step=rec.step,
             solved=solved,
             solve_time_s=(st.solve_time_s + st.setup_time_s) if solved else None,
-            source=st.source if st is not None else "plan",
+            source=st.source,
         )
 
     t0 = time.perf_counter()
     if spec.mode in ("mpc", "mpc-lp"):
         horizon = int(spec.horizon or DEFAULT_HORIZON)
-        args = (net, scenario, spec.strategy, horizon, spec.control_period, solver)
-        stages = {"fine_steps": spec.fine_steps, "coarse_step": spec.coarse_step}
+        problem = ProblemSettings(horizon=horizon, strategy=spec.strategy, fine_steps=spec.fine_steps,
+                                  coarse_step=spec.coarse_step)
         if spec.mode == "mpc":
-            res = run_closed_loop(*args, max_steps=limit, on_step=on_step, execution=spec.execution, **stages)
+            res = run_closed_loop(net, scenario, problem, solver, spec.control_period, spec.execution, limit, on_step)
         else:  # on the LP's own model the measured state is the predicted one: no execution choice
-            res = run_on_lp_model(*args, max_steps=limit, on_step=on_step, **stages)
+            res = run_on_lp_model(net, scenario, problem, solver, spec.control_period, limit, on_step)
     else:
         run_net = net
         if limit < net.max_steps:  # open loop runs to max_run_min: shorten the run instead
@@ -157,7 +147,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     m = res.metrics.as_dict()
     steps = len(res.records)
     tracking = tracking_errors(net, res.records, res.statuses)
-    cols = _step_arrays(spec.mode, res.statuses, steps, horizon)
+    cols = _step_arrays(res.statuses, steps)
     times = np.asarray(res.solve_times, dtype=float)
     state = res.final_state
     demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min

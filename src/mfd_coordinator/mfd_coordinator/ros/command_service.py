@@ -130,8 +130,8 @@ class CommandService:
         cmd, status, objective, solve_time = None, "", None, 0.0
         if forecast is not None:
             try:
-                cmd = self.coord.command(state, forecast)
-                st = self.coord.last_status
+                decision = self.coord.step(state, forecast)
+                cmd, st = decision.command, decision.report
                 status, objective, solve_time = status_text(st), st.objective, st.solve_time_s + st.setup_time_s
                 if st.source in ("fallback-plan", "default"):
                     self.log("warning", f"step {k}: solve failed ({st.solver_status}), sending {st.source}")

@@ -16,7 +16,7 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
 from mfd_coordinator.ros.command_service import CommandService
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
@@ -65,8 +65,9 @@ class CoordinatorNode(Node):
                                 warm_iteration_limit=None if p.warm_iteration_limit < 0 else p.warm_iteration_limit)
 
         def make() -> Coordinator:
-            return Coordinator(net, p.strategy, p.horizon, p.control_period, solver,
-                               fine_steps=p.fine_steps or None, coarse_step=p.coarse_step)
+            problem = ProblemSettings(horizon=p.horizon, strategy=p.strategy, fine_steps=p.fine_steps or None,
+                                      coarse_step=p.coarse_step)
+            return Coordinator(net, problem, solver, p.control_period)
 
         self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
         self._matched = p.min_command_subscribers == 0

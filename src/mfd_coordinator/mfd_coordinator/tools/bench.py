@@ -91,38 +91,39 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
 def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None):
     """Child process: the coordinator on the plant, as in the main job, timing every solve."""
     try:
-        from mfd_coordinator.coordinator import Coordinator, tracking_errors
+        from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
+        from mfd_coordinator.lp.problem import ProblemSettings
         from mfd_coordinator.lp.solvers import SolverSettings
-        from mfd_sim.metrics import summarise
-        from mfd_sim.model import demand_series
         from mfd_sim.network import load_network, packaged_config
         from mfd_sim.plant import Plant
-        from mfd_sim.runner import run_is_over
+        from mfd_sim.runner import run
 
         net = load_network(packaged_config(config) if config else None)
         sc = net.scenario("heavy")
         t = time.perf_counter()
-        coord = Coordinator(net, "proposed", horizon, period, SolverSettings(route=route, time_limit_s=time_limit))
+        coord = Coordinator(net, ProblemSettings(horizon=horizon), SolverSettings(route=route, time_limit_s=time_limit),
+                            period)
         q.put(("sizes", dict(sizes=coord.lp.sizes(), compile_s=time.perf_counter() - t, peak_mb=_peak_mb())))
-        plant = Plant(net, sc)
-        records = []
-        for _ in range(steps):
-            if run_is_over(net, sc, plant.state):
-                break
-            forecast = demand_series(net, sc, plant.state.step, horizon)
+        decide = controller(coord, sc)
+
+        def timed(state):
             t0 = time.perf_counter()
-            cmd = coord.command(plant.state, forecast)
+            decision = decide(state)
             t1 = time.perf_counter()
-            st = coord.last_status
+            st = decision.report
             if st.source != "plan":
                 row = dict(status=st.solver_status if st.source == "solve" else f"{st.source}: {st.solver_status}",
                            objective=st.objective, setup_s=st.setup_time_s, solve_s=st.solve_time_s,
                            command_s=max(0.0, (t1 - t0) - st.solve_time_s - st.setup_time_s), total_s=t1 - t0,
                            iterations=st.iterations)
                 q.put(("row", dict(row=row, peak_mb=_peak_mb())))
-            records.append(plant.step(cmd))
-            q.put(("step", dict(tracking_error=float(tracking_errors(net, records[-1:], [st])[0]))))
-        q.put(("metrics", dict(avg_total_min=summarise(net, records).avg_total_min, steps=len(records))))
+            return decision
+
+        def tracked(rec, st):
+            q.put(("step", dict(tracking_error=float(tracking_errors(net, [rec], [st])[0]))))
+
+        trace = run(Plant(net, sc), timed, steps, tracked)
+        q.put(("metrics", dict(avg_total_min=trace.metrics.avg_total_min, steps=len(trace.records))))
         q.put(("done", {}))
     except Exception as err:  # noqa: BLE001 -- reported in the table
         q.put(("error", dict(error=f"{type(err).__name__}: {err}")))
