@@ -1,4 +1,4 @@
-"""In-process ROS for tests: an own Context per test, a unique domain, bounded spins.
+"""ROS for tests: the shared in-process harness (`mfd_msgs_py.harness`), per-test domains, trajectory checks.
 
 Every test gets a ROS domain of its own, reserved machine-wide
 (`mfd_msgs_py.domains`), and localhost-only discovery, so test runs on the
@@ -8,12 +8,11 @@ never talk to each other.
 
 from __future__ import annotations
 
-import os
-import time
-
 import numpy as np
 
-from mfd_msgs_py.domains import reserve_domain_id
+from mfd_msgs_py.domains import reserve_domain_id, ros_env  # noqa: F401 -- the tests' import point
+from mfd_msgs_py.harness import RosHarness  # noqa: F401 -- the tests' import point
+from mfd_sim.plant import trajectory_difference
 
 _held = []  # reservations of the running test (conftest releases them after it)
 
@@ -30,74 +29,10 @@ def release_domains() -> None:
         _held.pop().release()
 
 
-def ros_env(domain_id: int) -> dict:
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    return env
-
-
-class RosHarness:
-    def __init__(self):
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-        self.context = Context()
-        self._domain = reserve_domain_id()
-        self.domain_id = self._domain.domain_id
-        # no signal handlers: pytest keeps its own Ctrl-C
-        rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.nodes = []
-
-    def add(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def node(self, name: str):
-        import rclpy
-
-        return self.add(rclpy.create_node(name, context=self.context))
-
-    def spin_until(self, done, timeout_s: float) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if done():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return done()
-
-    def spin_for(self, seconds: float) -> None:
-        self.spin_until(lambda: False, seconds)
-
-    def close(self) -> None:
-        import rclpy
-
-        for n in reversed(self.nodes):
-            close = getattr(n, "close", None)
-            if close is not None:
-                close()
-            self.executor.remove_node(n)
-            n.destroy_node()
-        self.executor.shutdown()
-        rclpy.shutdown(context=self.context)
-        self._domain.release()
-
-
 def assert_records_equal(got, want, atol=1e-9):
     """Two lists of StepRecord, field by field, to `atol` (the trajectory of a run)."""
-    assert len(got) == len(want)
-    for a, b in zip(got, want):
-        assert a.step == b.step
-        for name in ("demand", "admitted", "exited", "transferred", "connected", "released", "in_network",
-                     "in_buffers", "in_queues", "on_chargers"):
-            assert abs(getattr(a, name) - getattr(b, name)) <= atol, (a.step, name)
-        for name in ("density", "queue", "charging"):
-            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=atol,
-                                       err_msg=f"{a.step} {name}")
+    diff = trajectory_difference(got, want, atol)
+    assert diff is None, diff
 
 
 def assert_states_equal(a, b, atol=1e-9):

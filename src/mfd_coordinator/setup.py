@@ -42,7 +42,7 @@ setup(
             "replay = mfd_coordinator.bags.replay:main",
             "mfd-replay = mfd_coordinator.bags.replay:main",
             "mfd-suite = mfd_coordinator.bringup.suite:main",
-            "mfd-robustness = mfd_coordinator.tools.robustness:main",
+            "mfd-robustness = mfd_coordinator.tools.robustness.cli:main",
         ],
     },
 )

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, planned_commands
-from mfd_coordinator.lp.problem import ProblemSettings, build_problem
+from mfd_coordinator.lp.problem import CoordinatorProblem, ProblemSettings, build_problem
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.command import default_command
 from mfd_sim.metrics import RunMetrics
@@ -56,7 +57,9 @@ class Coordinator:
     the plan in between; None: open loop, one solve at the first step, its
     plan executed to its end, then the plant's default command.  `execution`:
     the basis of a held plan's shares (`lp/plan.py`), its predicted states or
-    the measured ones.  `step(state, forecast)` is what a control loop calls
+    the measured ones.  `make_solver(problem, solver)` builds what solves
+    the LP: `LPSolver`, or anything with its `solve` (fault injection passes
+    a failing one).  `step(state, forecast)` is what a control loop calls
     every step.
     """
 
@@ -67,6 +70,7 @@ class Coordinator:
         solver: SolverSettings | None = None,
         control_period: int | None = 1,
         execution: str = "predicted",
+        make_solver: Callable[[CoordinatorProblem, SolverSettings | None], LPSolver] = LPSolver,
     ):
         self.net = net
         self.settings = problem or ProblemSettings()
@@ -84,7 +88,7 @@ class Coordinator:
         self.execution = execution
         t = time.perf_counter()
         self.cpb = build_problem(net, self.settings)
-        self.lp = LPSolver(self.cpb, solver)
+        self.lp = make_solver(self.cpb, solver)
         self.build_time_s = time.perf_counter() - t
         self.plan: Plan | None = None
         self._default = default_command(net)

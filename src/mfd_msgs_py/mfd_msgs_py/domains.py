@@ -70,3 +70,15 @@ def reserve_domain_id(lock_dir: Path | None = None) -> DomainReservation:
             continue
         return DomainReservation(domain_id, fd)
     raise RuntimeError(f"ROS domain ids: all {count} ids {FIRST_ID}..{LAST_ID} are held (locks in {folder})")
+
+
+def ros_env(domain_id: int | None, base: dict | None = None) -> dict:
+    """The environment of a node process: `domain_id` (None: the inherited one), localhost discovery
+    unless set, and lines logged as they come."""
+    env = dict(os.environ if base is None else base)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["PYTHONUNBUFFERED"] = "1"  # lines reach the parent as they are logged
+    env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
+    return env

@@ -65,6 +65,10 @@ class CommandHolder:
         """A command computed for exactly this step has arrived (what lock-step waits for)."""
         return any(h.msg.valid_from_step == step for h in self._held)
 
+    def latest_start(self) -> int | None:
+        """valid_from_step of the latest command held; None if none is."""
+        return self._held[-1].msg.valid_from_step if self._held else None
+
     def command_for(self, step: int) -> HeldCommand | None:
         """The command to apply at `step`, or None for the plant's default."""
         live = [h for h in self._held if h.msg.valid_from_step <= step <= h.msg.valid_until_step]

@@ -117,6 +117,32 @@ class StepRecord:
     exits_by_destination: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
+# what two runs must agree on step by step to be the same trajectory
+RECORD_TOTALS = ("demand", "admitted", "exited", "transferred", "connected", "released", "in_network",
+                 "in_buffers", "in_queues", "on_chargers")
+RECORD_REGIONAL = ("density", "queue", "charging")
+
+
+def record_difference(a: StepRecord, b: StepRecord, atol: float = 1e-9) -> str | None:
+    """The first field in which two step records differ by more than `atol`, as text; None if they agree."""
+    if a.step != b.step:
+        return f"step {a.step} != {b.step}"
+    for name in RECORD_TOTALS:
+        if not abs(getattr(a, name) - getattr(b, name)) <= atol:
+            return f"step {a.step} {name}: {getattr(a, name)!r} != {getattr(b, name)!r}"
+    for name in RECORD_REGIONAL:
+        if not np.allclose(getattr(a, name), getattr(b, name), rtol=0, atol=atol):
+            return f"step {a.step} {name}: {getattr(a, name)!r} != {getattr(b, name)!r}"
+    return None
+
+
+def trajectory_difference(got: list[StepRecord], want: list[StepRecord], atol: float = 1e-9) -> str | None:
+    """Where two runs' records first differ (length, or a field beyond `atol`); None if they are the same."""
+    if len(got) != len(want):
+        return f"{len(got)} steps != {len(want)}"
+    return next((d for d in (record_difference(a, b, atol) for a, b in zip(got, want)) if d is not None), None)
+
+
 def _scale_to(cap, want):
     """Factor in [0, 1] that brings `want` down to `cap` (1 where want <= cap)."""
     # over="ignore": cap / want overflows for a subnormal `want` in the branch

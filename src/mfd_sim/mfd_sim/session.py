@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -29,6 +30,7 @@ class StepOutcome:
     record: StepRecord
     source: str  # "fresh" (computed for this step), "held" (an earlier one, still valid), "default"
     note: str = ""  # why a command was not used, when it was not
+    applied_from: int | None = None  # valid_from_step of the command applied; None: the default command
 
 
 class SimSession:
@@ -57,6 +59,9 @@ class SimSession:
         self.commands = CommandHolder(net, self.dims)
         self.records: list[StepRecord] = []
         self.sources: Counter = Counter()
+        self.accepted = 0  # commands taken by `offer_command`
+        # called with every step's outcome (fault injection and tracing watch the run here)
+        self.observers: list[Callable[[StepOutcome], None]] = []
 
     @property
     def step(self) -> int:
@@ -80,7 +85,9 @@ class SimSession:
 
     def offer_command(self, text: str):
         """Keep a command text for later steps; raises ValueError naming the problem."""
-        return self.commands.offer(text)
+        msg = self.commands.offer(text)
+        self.accepted += 1
+        return msg
 
     def has_fresh_command(self) -> bool:
         return self.commands.fresh_for(self.step)
@@ -103,7 +110,10 @@ class SimSession:
         self.commands.forget_before(k + 1)
         self.records.append(rec)
         self.sources[source] += 1
-        return StepOutcome(rec, source, note)
+        out = StepOutcome(rec, source, note, None if source == "default" else held.msg.valid_from_step)
+        for observe in self.observers:
+            observe(out)
+        return out
 
     def metrics_text(self, rec: StepRecord) -> str:
         return encode_metrics(rec, self.dims)

@@ -113,6 +113,20 @@ class SimulatorNode(Node):
         else:
             self._publish_inputs()
 
+    # -- for a supervisor (fault injection, tests) ------------------------------------
+    @property
+    def waiting_for_command(self) -> bool:
+        """The node has published a step's state and waits for its command (lock-step)."""
+        return self._phase == "waiting"
+
+    def expire_lockstep(self) -> None:
+        """Let the lock-step timeout of the step waited for fire at the next poll (counted and logged as one).
+
+        For a supervisor that knows the step's command will not come, so that
+        a run with lost commands takes seconds instead of a timeout per step.
+        """
+        self._deadline = 0.0
+
     # -- callbacks ------------------------------------------------------------------
     def _on_poll(self) -> None:
         now = time.monotonic()

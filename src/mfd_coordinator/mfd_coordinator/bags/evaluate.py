@@ -207,7 +207,8 @@ def rerun_coordinator(
         if forecast is None:
             out.no_forecast.append(k)
             continue
-        new = coord.step(state_from_msg(run.states[k]), forecast).command
+        decision = coord.step(state_from_msg(run.states[k]), forecast)
+        new = decision.command
         rec = run.commands.get(k)
         if rec is None:
             out.missing_recorded.append(k)
@@ -221,7 +222,7 @@ def rerun_coordinator(
             worst = max(worst, d)
         if worst > tol:
             out.differing_steps.append(k)
-        new_status = status_text(coord.last_status)
+        new_status = status_text(decision.report)
         if new_status != rec.status:
             out.status_mismatches.append((k, rec.status, new_status))
     return out

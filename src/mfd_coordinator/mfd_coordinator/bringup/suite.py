@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import threading
@@ -29,6 +28,7 @@ from mfd_coordinator.bags.storage import read_bag
 from mfd_coordinator.bringup.processes import Child, wait_any
 from mfd_coordinator.lp.problem import STRATEGIES
 from mfd_msgs_py import command_gate, start_gate
+from mfd_msgs_py.domains import ros_env
 from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
 
@@ -129,16 +129,6 @@ def _node_argv(module: str, params_file: str | None, params: dict) -> list[str]:
         value = json.dumps(v) if isinstance(v, bool) else str(v)  # true/false for ROS
         argv += ["-p", f"{k}:={value}"]
     return argv
-
-
-def _env(domain_id: int | None) -> dict:
-    env = dict(os.environ)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    if domain_id is not None:
-        env["ROS_DOMAIN_ID"] = str(domain_id)
-    env["PYTHONUNBUFFERED"] = "1"  # lines reach the suite as they are logged
-    env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
-    return env
 
 
 def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
@@ -259,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    env = _env(args.domain_id)
+    env = ros_env(args.domain_id)
     children: dict[str, Child] = {}
     code = 0
     try:

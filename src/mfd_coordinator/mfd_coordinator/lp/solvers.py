@@ -113,6 +113,11 @@ class SolveResult:
     # "interior point after warm stall" (route highs), or the route's solver
     method: str = ""
 
+    @classmethod
+    def from_error(cls, err: BaseException, solve_time_s: float) -> "SolveResult":
+        """A solve the solver raised out of: not ok, with the error as its status."""
+        return cls(status=f"error: {type(err).__name__}: {err}", ok=False, solve_time_s=solve_time_s)
+
 
 class LPSolver:
     """Solves one compiled problem again and again with new parameter values."""
@@ -123,6 +128,10 @@ class LPSolver:
         self._highs = None
         self._solved_once = False
         self._extract_structure()
+
+    def forget_warm_start(self) -> None:
+        """The next solve starts cold: no kept model or basis (route highs)."""
+        self._highs = None
 
     @property
     def warm_iteration_limit(self) -> int:
@@ -220,8 +229,7 @@ class LPSolver:
             cold.method = "interior point after warm stall"
             return cold
         except SOLVER_ERRORS as err:
-            return SolveResult(status=f"error: {type(err).__name__}: {err}", ok=False,
-                               solve_time_s=time.perf_counter() - t0)
+            return SolveResult.from_error(err, time.perf_counter() - t0)
 
     def _solve_highs(self, data, t0, warm: bool, limit: float, seed_warm: bool = False) -> SolveResult:
         import highspy
