@@ -2,7 +2,7 @@
 
 It does not use `mfd_coordinator.lp.problem` (nor its layout matrices): it reads
 the solution arrays through the flat index conventions documented in
-`mfd_coordinator.lp.layout` (reshaping them to (H, R, D, G) and friends),
+`mfd_coordinator.lp.index_map` (reshaping them to (H, R, D, G) and friends),
 recomputes every balance step by step with plain numpy, and checks every
 constraint of the linear program of MODEL.md section 4 and the strategy
 restrictions of section 5.  Units are those of the LP: vehicles and steps

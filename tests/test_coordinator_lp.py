@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.lp.inputs import lp_parameters
-from mfd_coordinator.lp.plan import ZERO_FLOW, plan_commands, planned_commands
+from mfd_coordinator.lp.plan import ZERO_FLOW, PlannedCommands
 from mfd_coordinator.lp.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.command import outflow_share_sum, validate_command
@@ -40,6 +40,11 @@ EV2 = [  # one EV group charging for tau = 2 steps
     {"name": "g0", "charging_steps": 0, "share": 0.5},
     {"name": "ev", "charging_steps": 2, "share": 0.5},
 ]
+
+
+def plan_commands(*args, **kwargs):
+    """Every command of a plan, built now."""
+    return list(PlannedCommands.from_solution(*args, **kwargs))
 
 
 def solve(net, state, H, forecast=None, route="highs", **problem_kw):
@@ -484,8 +489,8 @@ def test_later_steps_take_shares_of_the_predicted_or_the_measured_state(congeste
     res, par, cpb = solve(net, s, H, forecast=demand_series(net, sc, s.step, H), transfer_cost=1e-3)
     lay = cpb.layout
     # the shares' basis alone; the guard against a fuller region is tested apart
-    predicted = planned_commands(net, lay, res.values, par, execution="predicted", guard=False)
-    measured = planned_commands(net, lay, res.values, par, execution="measured", guard=False)
+    predicted = PlannedCommands.from_solution(net, lay, res.values, par, execution="predicted", guard=False)
+    measured = PlannedCommands.from_solution(net, lay, res.values, par, execution="measured", guard=False)
     # step 1 against the predicted state: planned flow / S at the predicted n(0)
     n_pred = res.values["n"][0].reshape(s.n.shape)
     send1 = sending_flow(net, n_pred).reshape(-1)
@@ -624,11 +629,9 @@ def test_a_later_step_gives_a_layers_excess_to_its_regions_other_layers():
     # vehicles (twice their share) and 1 EV over 1 -> 2. The plant can send only
     # 1.62 of group 0; the other 1.62 go to the EVs, which can still send 2.78
     # more: 2.62 EVs cross, the region's 4.24 planned vehicles are kept.
-    from mfd_coordinator.lp.layout import build_layout
-    from mfd_coordinator.lp.plan import PlannedCommands
-
+    from mfd_coordinator.lp.index_map import build_index_map
     net = network_from_dict(line_dict(2, groups=EV2, region={"chargers": 0.0}))
-    lay = build_layout(net)
+    lay = build_index_map(net)
     e12 = int(np.nonzero((net.edges[:, 0] == 0) & (net.edges[:, 1] == 1))[0][0])
     transfer = np.zeros((2, lay.E, lay.D, lay.G))
     transfer[1, e12, 0] = [3.24, 1.0]
@@ -652,11 +655,9 @@ def _held_line_plan(admit_all: bool):
     in the buffer; at step 1 it sends region 1's 6 over 1 -> 2, exits region
     2's 6 and admits the 5: after it, 9 in region 1 and 10 in region 2.
     """
-    from mfd_coordinator.lp.layout import build_layout
-    from mfd_coordinator.lp.plan import PlannedCommands
-
+    from mfd_coordinator.lp.index_map import build_index_map
     net = network_from_dict(line_dict(2, groups=G0))
-    lay = build_layout(net)
+    lay = build_index_map(net)
     e12 = int(np.nonzero((net.edges[:, 0] == 0) & (net.edges[:, 1] == 1))[0][0])
     zeros = lambda *shape: np.zeros((2, *shape))  # noqa: E731
     transfer = np.zeros((2, lay.E, lay.D, lay.G))

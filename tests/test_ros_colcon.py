@@ -14,9 +14,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.process, pytest.mark.slow]
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGES = ("mfd_msgs_py", "mfd_sim", "mfd_coordinator")
 SUITE_EXECUTABLES = {
-    "mfd_sim": {"simulator", "mfd-simulator"},
-    "mfd_coordinator": {"coordinator", "mfd-coordinator", "recorder", "mfd-recorder", "replay", "mfd-replay",
-                        "mfd-suite"},
+    "mfd_sim": {"simulator"},
+    "mfd_coordinator": {"coordinator", "recorder", "mfd-replay", "mfd-suite"},
 }
 
 

@@ -10,7 +10,7 @@ import pytest
 from mfd_coordinator.bags.storage import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
 from mfd_coordinator.coordinator import Coordinator, StepStatus, run_closed_loop
 from mfd_coordinator.lp.problem import ProblemSettings
-from mfd_coordinator.ros.command_service import CommandService, status_text
+from mfd_coordinator.ros.command_worker import CommandWorker, status_text
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     STATE_TOPIC,
@@ -122,7 +122,7 @@ def _service(make=None, **kw):
         return c
 
     sent = []
-    svc = CommandService(NET, factory, sent.append, _Log(), **kw)
+    svc = CommandWorker(NET, factory, sent.append, _Log(), **kw)
     return svc, sent, made
 
 

@@ -24,7 +24,6 @@ setup(
         "console_scripts": [
             "mfd-plant = mfd_sim.cli:main",
             "simulator = mfd_sim.simulator_node:main",
-            "mfd-simulator = mfd_sim.simulator_node:main",
         ],
     },
 )

@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from mfd_coordinator.lp.inputs import lp_parameters
-from mfd_coordinator.lp.plan import EXECUTIONS, Plan, planned_commands
+from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
 from mfd_coordinator.lp.problem import CoordinatorProblem, ProblemSettings, build_problem
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.command import default_command
@@ -110,7 +110,7 @@ class Coordinator:
         fine = self.settings.plan_steps
         flows = {name: a[:fine] for name, a in res.values.items()}
         try:
-            cmds = planned_commands(
+            cmds = PlannedCommands.from_solution(
                 self.net, self.cpb.layout, flows, values,
                 admit_all=self.settings.strategy == "wdm", execution=self.execution,
             )

@@ -70,6 +70,16 @@ FINAL_ACK_S = 10.0  # at the end: longest wait for the subscribers to acknowledg
 
 
 class SimulatorNode(Node):
+    """The plant as a ROS node: publishes each step's forecast and state, applies the commands it receives.
+
+    `params` override the ROS parameters (`PARAMS`; `--help` lists them), as
+    a parameter file would.  In lock-step mode a step is taken when its
+    command has arrived or `lockstep_timeout_s` has passed; in timer mode
+    every `T_s / real_time_factor` seconds.  The run itself is a
+    `SimSession` (no ROS); at its end the node publishes the final state
+    and, with `results_path`, writes the run's metrics.
+    """
+
     def __init__(self, context=None, **params):
         super().__init__("simulator", context=context, parameter_overrides=overrides(PARAMS, params))
         self.p = p = declare_params(self, PARAMS)

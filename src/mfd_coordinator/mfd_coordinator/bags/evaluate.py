@@ -20,7 +20,7 @@ from mfd_coordinator.bags.storage import Bag
 from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
-from mfd_coordinator.ros.command_service import covering_forecast, status_text
+from mfd_coordinator.ros.command_worker import covering_forecast, status_text
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,

@@ -1,9 +1,9 @@
-"""`replay`: play a recorded bag back, or re-evaluate it offline.
+"""`mfd-replay`: play a recorded bag back, or re-evaluate it offline.
 
-    replay play BAG [--rate R] [--topics T ...]      republish on the topics (ROS)
-    replay metrics BAG [--config NET]                recompute the run's metrics (no ROS)
-    replay coordinator BAG [--config NET] [...]      re-run the coordinator on every recorded
-                                                     state, report how the commands differ (no ROS)
+    mfd-replay play BAG [--rate R] [--topics T ...]      republish on the topics (ROS)
+    mfd-replay metrics BAG [--config NET]                recompute the run's metrics (no ROS)
+    mfd-replay coordinator BAG [--config NET] [...]      re-run the coordinator on every recorded
+                                                         state, report how the commands differ (no ROS)
 
 ROS arguments for `play` follow ``--ros-args`` as for any node.
 """
@@ -23,7 +23,7 @@ from mfd_msgs_py import TOPIC_QOS
 from mfd_sim.messages import dims_of
 from mfd_sim.network import ConfigError, load_network
 
-PROG = "replay"
+PROG = "mfd-replay"
 
 
 def _parser() -> argparse.ArgumentParser:

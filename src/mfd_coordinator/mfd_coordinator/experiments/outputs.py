@@ -1,6 +1,6 @@
 """What an experiment writes: trajectories (npz), the metrics table, run_info.json.
 
-Layout of an output directory::
+IndexMap of an output directory::
 
     DIR/metrics.csv, metrics.json, metrics.md   one row per (scenario, strategy)
     DIR/run_info.json                           command, options, seed, git, versions, machine

@@ -10,9 +10,9 @@ No ROS here: the rolling horizon (`mfd_coordinator.coordinator`) and the node
 (`mfd_coordinator.ros`) are built on it.
 """
 
+from mfd_coordinator.lp.index_map import IndexMap, build_index_map
 from mfd_coordinator.lp.inputs import lp_parameters
-from mfd_coordinator.lp.layout import Layout, build_layout
-from mfd_coordinator.lp.plan import Plan, PlannedCommands, planned_commands
+from mfd_coordinator.lp.plan import Plan, PlannedCommands
 from mfd_coordinator.lp.problem import (
     DEFAULT_HORIZON,
     STRATEGIES,
@@ -30,14 +30,13 @@ __all__ = [
     "CoordinatorProblem",
     "LPParameters",
     "LPSolver",
-    "Layout",
+    "IndexMap",
     "Plan",
     "PlannedCommands",
     "ProblemSettings",
     "SolveResult",
     "SolverSettings",
-    "build_layout",
+    "build_index_map",
     "build_problem",
     "lp_parameters",
-    "planned_commands",
 ]

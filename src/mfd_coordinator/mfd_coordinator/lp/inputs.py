@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfd_coordinator.lp.layout import Layout
+from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters
 from mfd_sim.model import sending_flow
 from mfd_sim.network import Network
 from mfd_sim.plant import PlantState
 
 
-def lp_parameters(net: Network, lay: Layout, state: PlantState, forecast: np.ndarray, horizon: int) -> LPParameters:
+def lp_parameters(net: Network, lay: IndexMap, state: PlantState, forecast: np.ndarray, horizon: int) -> LPParameters:
     """`forecast` is the demand (H', O, D, G) for steps k, k+1, ...; padded with 0 to H."""
     forecast = np.asarray(forecast, dtype=float)
     H = horizon

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mfd_coordinator.lp.layout import Layout
+from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters
 from mfd_sim.command import PlantCommand, clamped_command, validate_command
 from mfd_sim.model import sending_flow
@@ -110,7 +110,7 @@ class PlannedCommands(Sequence):
     would be wasted work.
     """
 
-    def __init__(self, net: Network, lay: Layout, flows: dict, basis: dict, execution: str, admit_all: bool,
+    def __init__(self, net: Network, lay: IndexMap, flows: dict, basis: dict, execution: str, admit_all: bool,
                  predicted: np.ndarray | None = None, guard: bool = True):
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
@@ -127,7 +127,7 @@ class PlannedCommands(Sequence):
         self._cache: dict[int, PlantCommand] = {}
 
     @property
-    def layout(self) -> Layout:
+    def layout(self) -> IndexMap:
         return self._lay
 
     def __len__(self) -> int:
@@ -251,50 +251,39 @@ class PlannedCommands(Sequence):
         validate_command(net, cmd)
         return cmd
 
+    @classmethod
+    def from_solution(
+        cls,
+        net: Network,
+        lay: IndexMap,
+        values: dict,
+        params: LPParameters,
+        admit_all: bool = False,
+        steps: int | None = None,
+        execution: str = "predicted",
+        guard: bool = True,
+    ) -> "PlannedCommands":
+        """Commands for the first `steps` (default all) planned steps of an LP solution, built lazily.
 
-def planned_commands(
-    net: Network,
-    lay: Layout,
-    values: dict,
-    params: LPParameters,
-    admit_all: bool = False,
-    steps: int | None = None,
-    execution: str = "predicted",
-    guard: bool = True,
-) -> PlannedCommands:
-    """Commands for the first `steps` (default all) planned steps of an LP solution, built lazily.
-
-    `guard`: a later step asked for against a measured state fills no region
-    beyond the plan's prediction (module docstring). Raises ValueError at once
-    if the solution is not finite or its first command is not valid, so a bad
-    plan is refused when it is made.
-    """
-    H = values["n"].shape[0]
-    steps = H if steps is None else min(steps, H)
-    for name in ("n", "transfer", "to_station", "exit", "connect", "admit", "buffer", "queue"):
-        if not np.all(np.isfinite(values[name][:steps])):
-            raise ValueError(f"{name}: the solution is not finite")
-    flows = {k: np.maximum(values[k][:steps], 0.0) for k in ("transfer", "to_station", "exit", "connect", "admit")}
-    n_at = np.vstack([params.n0[None], np.maximum(values["n"][: steps - 1], 0.0)])
-    basis = {
-        "n": n_at.reshape(steps, lay.R, lay.D, lay.G),
-        "buffer": np.vstack([params.buffer0[None], values["buffer"][: steps - 1]]),
-        "queue": np.vstack([params.queue0[None], values["queue"][: steps - 1]]),
-        "demand": params.demand[:steps],
-    }
-    predicted = np.maximum(values["n"][:steps], 0.0) @ lay.layer_region.T
-    cmds = PlannedCommands(net, lay, flows, basis, execution, admit_all, predicted, guard)
-    cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
-    return cmds
-
-
-def plan_commands(
-    net: Network,
-    lay: Layout,
-    values: dict,
-    params: LPParameters,
-    admit_all: bool = False,
-    steps: int | None = None,
-) -> list[PlantCommand]:
-    """Every command of `planned_commands` (shares against the predicted states), built now."""
-    return list(planned_commands(net, lay, values, params, admit_all, steps))
+        `guard`: a later step asked for against a measured state fills no region
+        beyond the plan's prediction (module docstring). Raises ValueError at once
+        if the solution is not finite or its first command is not valid, so a bad
+        plan is refused when it is made.
+        """
+        H = values["n"].shape[0]
+        steps = H if steps is None else min(steps, H)
+        for name in ("n", "transfer", "to_station", "exit", "connect", "admit", "buffer", "queue"):
+            if not np.all(np.isfinite(values[name][:steps])):
+                raise ValueError(f"{name}: the solution is not finite")
+        flows = {k: np.maximum(values[k][:steps], 0.0) for k in ("transfer", "to_station", "exit", "connect", "admit")}
+        n_at = np.vstack([params.n0[None], np.maximum(values["n"][: steps - 1], 0.0)])
+        basis = {
+            "n": n_at.reshape(steps, lay.R, lay.D, lay.G),
+            "buffer": np.vstack([params.buffer0[None], values["buffer"][: steps - 1]]),
+            "queue": np.vstack([params.queue0[None], values["queue"][: steps - 1]]),
+            "demand": params.demand[:steps],
+        }
+        predicted = np.maximum(values["n"][:steps], 0.0) @ lay.layer_region.T
+        cmds = cls(net, lay, flows, basis, execution, admit_all, predicted, guard)
+        cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
+        return cmds

@@ -32,7 +32,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
-from mfd_coordinator.lp.layout import Layout, build_layout
+from mfd_coordinator.lp.index_map import IndexMap, build_index_map
 from mfd_sim.command import sp_route_shares
 from mfd_sim.model import free_flow_steps
 from mfd_sim.network import Network
@@ -151,7 +151,7 @@ class CoordinatorProblem:
 
     net: Network
     settings: ProblemSettings
-    layout: Layout
+    layout: IndexMap
     problem: cp.Problem
     stage_sum: sp.csr_matrix  # (K, H) per-step demand and releases -> per stage (`stage_sums`), built once
     params: dict = field(default_factory=dict)
@@ -226,7 +226,7 @@ def charging_tail(H: int, taus: np.ndarray, start: np.ndarray | None = None) -> 
     return np.maximum(0, k + taus[None, :] - H).astype(float)
 
 
-def terminal_costs(net: Network, lay: Layout) -> dict[str, np.ndarray]:
+def terminal_costs(net: Network, lay: IndexMap) -> dict[str, np.ndarray]:
     """Lower bounds of the states a vehicle left at the horizon's end is still counted in.
 
     A vehicle counted after step H-1 that needs T steps to leave the network
@@ -249,7 +249,7 @@ def terminal_costs(net: Network, lay: Layout) -> dict[str, np.ndarray]:
     return {"n": layer, "buffer": buffer.reshape(-1), "queue": layer[lay.ev_layers], "released_late": T[rr, dd]}
 
 
-def restricted_columns(net: Network, lay: Layout, strategy: str) -> tuple[np.ndarray, np.ndarray]:
+def restricted_columns(net: Network, lay: IndexMap, strategy: str) -> tuple[np.ndarray, np.ndarray]:
     """Edge-layer and EV-layer columns a strategy fixes to zero (transfers, charging)."""
     no_edge = np.zeros(lay.E * lay.D * lay.G, dtype=bool)
     no_charge = np.zeros(len(lay.ev_layers), dtype=bool)
@@ -263,7 +263,15 @@ def restricted_columns(net: Network, lay: Layout, strategy: str) -> tuple[np.nda
 
 
 def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem:
-    lay = build_layout(net)
+    """The LP of MODEL.md section 4 for `net`, compiled once, with the measured state and forecast as parameters.
+
+    Its variables are per stage (`settings.stages`) and flattened per layer
+    (`index_map.IndexMap`); the strategy's restrictions (section 5) and the
+    terminal cost-to-go are built in.  Every solve only sets the parameters
+    (`CoordinatorProblem.set_parameters` with `inputs.lp_parameters`), so the
+    problem is DPP and the solver's data change only in `b`.
+    """
+    lay = build_index_map(net)
     stages = np.asarray(settings.stages)
     H = len(stages)  # stages (one step each on the uniform grid)
     dt = stages.astype(float)[:, None]  # (H, 1) steps per stage

@@ -1,7 +1,7 @@
 """`coordinator`: the rolling-horizon coordinator as a ROS 2 node.
 
 Subscribes to /mfd/state and /mfd/forecast, publishes /mfd/command.  The
-callbacks only decode and validate (milliseconds); `CommandService` solves on
+callbacks only decode and validate (milliseconds); `CommandWorker` solves on
 its own thread, so the executor is never blocked by a solve and no state is
 dropped while one runs.  An invalid message is logged and ignored: the node
 never stops on input, and the last good plan is what it falls back on.
@@ -18,7 +18,7 @@ from std_msgs.msg import String
 from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
-from mfd_coordinator.ros.command_service import CommandService
+from mfd_coordinator.ros.command_worker import CommandWorker
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
 from mfd_sim.network import load_network
@@ -57,6 +57,14 @@ MATCH_POLL_S = 0.02
 
 
 class CoordinatorNode(Node):
+    """The coordinator as a ROS node: answers every state on /mfd/state with a command on /mfd/command.
+
+    `params` override the ROS parameters (`PARAMS`).  The solve runs on a
+    worker thread (`CommandWorker`), so the executor keeps serving the
+    subscriptions meanwhile; the first command goes out only once
+    `min_command_subscribers` listen (or `startup_timeout_s` has passed).
+    """
+
     def __init__(self, context=None, **params):
         super().__init__("coordinator", context=context, parameter_overrides=overrides(PARAMS, params))
         p = self.p = declare_params(self, PARAMS)
@@ -71,7 +79,7 @@ class CoordinatorNode(Node):
 
         self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
         self._matched = p.min_command_subscribers == 0
-        self.service = CommandService(net, make, self._publish, self._log, p.hold_steps, p.forecast_wait_s)
+        self.service = CommandWorker(net, make, self._publish, self._log, p.hold_steps, p.forecast_wait_s)
         self.create_subscription(String, STATE_TOPIC, self._on_state, qos_profile(STATE_TOPIC))
         self.create_subscription(String, FORECAST_TOPIC, self._on_forecast, qos_profile(FORECAST_TOPIC))
         self.rejected = 0

@@ -47,7 +47,7 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
     """
     try:
         from mfd_coordinator.lp.inputs import lp_parameters
-        from mfd_coordinator.lp.plan import plan_commands
+        from mfd_coordinator.lp.plan import PlannedCommands
         from mfd_coordinator.lp.problem import ProblemSettings, build_problem
         from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
         from mfd_sim.model import demand_series
@@ -71,7 +71,7 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
             res = lp.solve(values)
             t1 = time.perf_counter()
             if res.ok:
-                plan_commands(net, cpb.layout, res.values, values, steps=1)
+                PlannedCommands.from_solution(net, cpb.layout, res.values, values, steps=1)
             t2 = time.perf_counter()
             row = dict(
                 status=res.status,

@@ -20,7 +20,7 @@ from mfd_sim.network import Network
 
 
 @dataclass(frozen=True, eq=False)
-class Layout:
+class IndexMap:
     R: int
     D: int
     G: int
@@ -50,7 +50,7 @@ def _sel(rows, cols, shape):
     return sp.csr_matrix((np.ones(len(rows)), (rows, np.asarray(cols))), shape=shape)
 
 
-def build_layout(net: Network) -> Layout:
+def build_index_map(net: Network) -> IndexMap:
     R, D, G, E, O = net.n_regions, len(net.destinations), net.n_groups, len(net.edges), len(net.origins)
     M = R * D * G
     layer = np.arange(M).reshape(R, D, G)
@@ -75,7 +75,7 @@ def build_layout(net: Network) -> Layout:
     b_idx = np.arange(O * D * G).reshape(O, D, G)
     buffer_to_layer = _sel(layer[net.origins].ravel(), b_idx.ravel(), (M, O * D * G))
     buffer_origin = _sel(np.repeat(np.arange(O), D * G), b_idx.ravel(), (O, O * D * G))
-    return Layout(
+    return IndexMap(
         R=R, D=D, G=G, E=E, O=O, M=M,
         edge_out=edge_out, edge_in=edge_in, edge_total=edge_total, layer_region=layer_region,
         ev_layers=ev_layers, ev_to_layer=ev_to_layer, ev_region=ev_region,

@@ -60,7 +60,7 @@ def covering_forecast(forecasts: Iterable[tuple[int, np.ndarray]], step: int) ->
     return demand[step - start :]
 
 
-class CommandService:
+class CommandWorker:
     def __init__(
         self,
         net: Network,
