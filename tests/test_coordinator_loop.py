@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from lp_evaluator import check_plan, next_hops
-from mfd_coordinator.coordinator import Coordinator, run_closed_loop, run_open_loop
+from mfd_coordinator.coordinator import Coordinator, controller, run_closed_loop, run_open_loop
 from mfd_coordinator.lp.problem import STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolveResult, SolverSettings
 from mfd_sim.command import default_command, validate_command
 from mfd_sim.model import demand_series, entry_capacity
 from mfd_sim.network import grid_network_dict, load_network, network_from_dict
 from mfd_sim.plant import Plant
+from mfd_sim.runner import run
 from netfactory import net_dict
 
 G0 = [{"name": "g0", "charging_steps": 0, "share": 1.0}]
@@ -111,6 +112,33 @@ def test_open_loop_infeasible_hard_problem_runs_on_the_default_command(strategy)
     st = res.statuses[0]
     assert st.source == "default" and "infeasible" in st.solver_status
     assert len(res.records) > 0 and np.isfinite(res.metrics.total_time_spent_veh_h)
+
+
+def test_an_open_loop_coordinator_solves_once_then_runs_on_the_default_command():
+    # control_period=None: one solve, its 4 planned steps, then the plant's
+    # default command ("after-plan") without another solve; the default is
+    # what the plant applies when given None, so the steps after the plan
+    # equal an uncontrolled continuation from the same state.
+    net = grid2(mean=600.0)
+    sc = net.scenario("s")
+    solvers = []
+
+    def make_solver(cpb, settings):
+        solvers.append(LPSolver(cpb, settings))
+        return solvers[-1]
+
+    coord = Coordinator(net, ProblemSettings(horizon=4), control_period=None, make_solver=make_solver)
+    calls = []
+    real = solvers[0].solve
+    solvers[0].solve = lambda *a, **k: calls.append(1) or real(*a, **k)
+    decide = controller(coord, sc)
+    decisions = []
+    trace = run(Plant(net, sc), lambda state: decisions.append(decide(state)) or decisions[-1], max_steps=8)
+    assert [s.source for s in trace.reports] == ["solve"] + ["plan"] * 3 + ["after-plan"] * 4
+    assert len(calls) == 1
+    default = default_command(net)
+    for d in decisions[4:]:
+        assert all(np.array_equal(a, b) for a, b in zip(d.command.arrays(), default.arrays()))
 
 
 # ------------------------------------------------------------------ all strategies agree without congestion

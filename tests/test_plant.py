@@ -17,7 +17,7 @@ from mfd_sim.metrics import summarise, trajectory_arrays
 from mfd_sim.model import sending_flow
 from mfd_sim.network import load_network, network_from_dict
 from mfd_sim.plant import InvariantViolation, Plant, empty_state
-from mfd_sim.runner import run_plant
+from mfd_sim.runner import Decision, run, run_plant
 from netfactory import line_dict, single_dict, zeros_demand
 
 G0 = {"name": "g0", "charging_steps": 0, "share": 1.0}
@@ -728,9 +728,38 @@ def test_run_plant_stops_when_every_vehicle_has_exited():
     assert m.avg_travel_min == pytest.approx(1.0)
     assert m.avg_total_min == pytest.approx(1.0)
     assert m.max_density_veh_km == pytest.approx(20.0)
-    traj = trajectory_arrays(records)
+    traj = trajectory_arrays(net, records)
     assert traj["in_network"].tolist() == pytest.approx([20, 20, 20, 0])
     assert traj["density"].shape == (4, 1)
+    assert traj["time_min"].tolist() == pytest.approx([1, 2, 3, 4])  # each step ends T_s = 1 min later
+
+
+def test_run_asks_the_controller_every_step_and_keeps_its_reports():
+    # 10 veh a minute for 3 min into one region.  A controller closes the origin
+    # for the first 2 steps, then leaves the default command: step 2 admits all
+    # 30 (entry capacity 2000 veh/h = 33.3 a step), at density rho_c = 30 the
+    # region sends q_c = 30 veh a step, so all 30 exit in step 3, as late as the
+    # last of the uncontrolled run's 10-vehicle batches.
+    d = single_dict(groups=[{"name": "g0", "charging_steps": 0, "share": 1.0}], sampling_time_s=60,
+                    scenarios={"flat": {"ramp_up_end_min": 0, "plateau_end_min": 3, "end_min": 3,
+                                        "mean_veh_per_h": 600.0}})
+    net = network_from_dict(d)
+    closed = default_command(net)
+    closed.admission[:] = 0.0
+
+    def controller(state):
+        return Decision(closed if state.step < 2 else None, report=f"k={state.step}")
+
+    seen = []
+    trace = run(Plant(net, net.scenario("flat")), controller, on_step=lambda rec, rep: seen.append((rec.step, rep)))
+    free = run(Plant(net, net.scenario("flat")))
+    assert [r.admitted for r in trace.records] == pytest.approx([0, 0, 30, 0])
+    assert [r.exited for r in trace.records] == pytest.approx([0, 0, 0, 30])
+    assert [r.exited for r in free.records] == pytest.approx([0, 10, 10, 10])
+    assert trace.reports == [f"k={k}" for k in range(4)] and seen == list(enumerate(trace.reports))
+    assert free.reports == [None] * 4 and trace.final_state.step == 4
+    # waiting 2 + 1 steps for the first 10, 1 + 1 for the next, 0 + 1 for the last: 2 min a vehicle
+    assert trace.metrics.avg_total_min == pytest.approx(2.0) and free.metrics.avg_total_min == pytest.approx(1.0)
 
 
 def test_run_plant_max_steps_and_callback():

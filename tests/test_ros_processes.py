@@ -82,7 +82,7 @@ def test_replay_cli_reevaluates_the_bag(suite_run):
     assert cmp["compared"] == N + 1 and cmp["max_abs_diff"] == 0.0 and cmp["differing_steps"] == []
     bad = subprocess.run([PY, "-m", "mfd_coordinator.bags.replay", "metrics", str(out / "nothing")],
                          capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and bad.stderr.startswith("replay: ")
+    assert bad.returncode == 2 and bad.stderr.startswith("mfd-replay: ")
 
 
 def test_the_suite_bag_is_complete_and_replay_refuses_one_with_a_gap(suite_run, tmp_path):
@@ -105,7 +105,7 @@ def test_the_suite_bag_is_complete_and_replay_refuses_one_with_a_gap(suite_run, 
     w.close()
     c = subprocess.run([PY, "-m", "mfd_coordinator.bags.replay", "coordinator", str(gap), "--json"],
                        capture_output=True, text=True, timeout=120)
-    assert c.returncode == 2 and c.stderr.strip() == "replay: bag incomplete: command: step 2 missing", c.stderr
+    assert c.returncode == 2 and c.stderr.strip() == "mfd-replay: bag incomplete: command: step 2 missing", c.stderr
 
 
 def test_replay_play_republishes_the_bag_to_another_process(suite_run):

@@ -238,6 +238,12 @@ def run_closed_loop(
     return result_of(run(Plant(net, scenario), controller(coord, scenario), max_steps, on_step), coord)
 
 
+def open_loop_coordinator(net: Network, strategy: str, horizon: int | None, solver: SolverSettings | None):
+    """One solve over `horizon` steps (default: the run length), the demand known, hard EV fulfilment."""
+    problem = ProblemSettings(horizon=horizon or net.max_steps, strategy=strategy, fulfilment="hard")
+    return Coordinator(net, problem, solver, control_period=None)
+
+
 def run_open_loop(
     net: Network,
     scenario: Scenario,
@@ -252,6 +258,5 @@ def run_open_loop(
     requested entry must be connected by its end (eq. C_fulfillment).  After
     the plan ends the plant gets its default command.
     """
-    problem = ProblemSettings(horizon=horizon or net.max_steps, strategy=strategy, fulfilment="hard")
-    coord = Coordinator(net, problem, solver, control_period=None)
+    coord = open_loop_coordinator(net, strategy, horizon, solver)
     return result_of(run(Plant(net, scenario), controller(coord, scenario), None, on_step), coord)

@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, controller, result_of
+from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, controller, open_loop_coordinator, result_of
 from mfd_coordinator.lp.plan import Plan
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_sim.command import PlantCommand
-from mfd_sim.model import region_density, sending_flow
+from mfd_sim.model import sending_flow
 from mfd_sim.network import Network, Scenario
-from mfd_sim.plant import Plant, PlantState, StepRecord
+from mfd_sim.plant import Plant, PlantState, StepRecord, state_fields
 from mfd_sim.runner import run
 
 
@@ -75,13 +75,7 @@ def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarr
         held_release=float(held.sum()),
         boundary_limited=0,
         metered=float(max(sending_flow(net, state.n).sum() - out.sum(), 0.0)),
-        density=region_density(net, n),
-        queue=new.queue.sum(axis=(1, 2)),
-        charging=new.release.sum(axis=(1, 2, 3)),
-        in_network=float(n.sum()),
-        in_buffers=float(new.buffer.sum()),
-        in_queues=float(new.queue.sum()),
-        on_chargers=float(new.release.sum()),
+        **state_fields(net, new),
         conservation_rel_error=abs(present - new.requested) / max(1.0, new.requested),
         exits_by_destination=v["exit"].copy(),
     )
@@ -137,6 +131,5 @@ def run_open_loop_on_lp_model(
     on_step=None,
 ) -> ClosedLoopResult:
     """The open-loop plan's own trajectory (one solve, demand known, hard fulfilment), to the plan's end."""
-    H = horizon or net.max_steps
-    coord = Coordinator(net, ProblemSettings(horizon=H, strategy=strategy, fulfilment="hard"), solver, None)
-    return _run_on_model(net, scenario, coord, min(H, net.max_steps), on_step)
+    coord = open_loop_coordinator(net, strategy, horizon, solver)
+    return _run_on_model(net, scenario, coord, min(coord.horizon, net.max_steps), on_step)

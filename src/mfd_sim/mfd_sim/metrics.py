@@ -65,10 +65,20 @@ def summarise(net: Network, records: list[StepRecord]) -> RunMetrics:
     )
 
 
-def trajectory_arrays(records: list[StepRecord]) -> dict[str, np.ndarray]:
-    """Per-step series (for figures and saved trajectories), shape (steps, ...)."""
-    keys = ("density", "queue", "charging")
-    out = {k: np.array([getattr(r, k) for r in records]) for k in keys}
-    for k in ("demand", "admitted", "exited", "in_network", "in_buffers", "in_queues", "on_chargers"):
-        out[k] = np.array([getattr(r, k) for r in records])
+TRAJECTORY_TOTALS = ("in_network", "in_buffers", "in_queues", "on_chargers", "demand", "admitted", "exited",
+                     "conservation_rel_error", "metered")
+TRAJECTORY_REGIONAL = ("density", "queue", "charging")
+
+
+def trajectory_arrays(net: Network, records: list[StepRecord]) -> dict[str, np.ndarray]:
+    """Per-step series (for figures and saved trajectories): (steps,) totals, (steps, R) per region.
+
+    `step` is the step index k, `time_min` the time at the step's end.
+    """
+    steps = np.array([r.step for r in records], dtype=int)
+    out = {"step": steps, "time_min": (steps + 1.0) * net.sampling_time_s / 60.0}
+    for k in TRAJECTORY_REGIONAL:
+        out[k] = np.array([getattr(r, k) for r in records], dtype=float).reshape(len(records), net.n_regions)
+    for k in TRAJECTORY_TOTALS:
+        out[k] = np.array([getattr(r, k) for r in records], dtype=float)
     return out

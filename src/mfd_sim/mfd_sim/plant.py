@@ -143,6 +143,19 @@ def trajectory_difference(got: list[StepRecord], want: list[StepRecord], atol: f
     return next((d for d in (record_difference(a, b, atol) for a, b in zip(got, want)) if d is not None), None)
 
 
+def state_fields(net: Network, state: PlantState) -> dict:
+    """The fields of a step's record that describe the state after the step."""
+    return dict(
+        density=region_density(net, state.n),
+        queue=state.queue.sum(axis=(1, 2)),
+        charging=state.release.sum(axis=(1, 2, 3)),
+        in_network=float(state.n.sum()),
+        in_buffers=float(state.buffer.sum()),
+        in_queues=float(state.queue.sum()),
+        on_chargers=float(state.release.sum()),
+    )
+
+
 def _scale_to(cap, want):
     """Factor in [0, 1] that brings `want` down to `cap` (1 where want <= cap)."""
     # over="ignore": cap / want overflows for a subnormal `want` in the branch
@@ -288,13 +301,7 @@ class Plant:
             held_release=float(held.sum()),
             boundary_limited=limited,
             metered=max(metered, 0.0),
-            density=region_density(net, n),
-            queue=new.queue.sum(axis=(1, 2)),
-            charging=new.release.sum(axis=(1, 2, 3)),
-            in_network=float(n.sum()),
-            in_buffers=float(new.buffer.sum()),
-            in_queues=float(new.queue.sum()),
-            on_chargers=float(new.release.sum()),
+            **state_fields(net, new),
             conservation_rel_error=rel_err,
             exits_by_destination=to_exit.sum(axis=(0, 2)),
         )

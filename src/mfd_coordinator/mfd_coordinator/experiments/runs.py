@@ -27,6 +27,7 @@ from mfd_coordinator.experiments.outputs import FAILED_SOURCES, run_key, trackin
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
+from mfd_sim.metrics import trajectory_arrays
 from mfd_sim.network import Network
 from mfd_sim.runner import everyone_exited
 
@@ -172,27 +173,8 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         "wall_time_s": wall,
         "error": "",
     }
-    recs = res.records
     traj = {
-        "step": np.array([r.step for r in recs], dtype=int),
-        "time_min": (np.array([r.step for r in recs], dtype=float) + 1.0) * net.sampling_time_s / 60.0,
-        "density": np.array([r.density for r in recs]).reshape(steps, net.n_regions),
-        "queue": np.array([r.queue for r in recs]).reshape(steps, net.n_regions),
-        "charging": np.array([r.charging for r in recs]).reshape(steps, net.n_regions),
-        **{
-            k: np.array([getattr(r, k) for r in recs], dtype=float)
-            for k in (
-                "in_network",
-                "in_buffers",
-                "in_queues",
-                "on_chargers",
-                "demand",
-                "admitted",
-                "exited",
-                "conservation_rel_error",
-                "metered",
-            )
-        },
+        **trajectory_arrays(net, res.records),
         "tracking_error_veh": tracking,
         **cols,
         # run metadata (0-d arrays)
