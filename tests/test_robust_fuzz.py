@@ -428,7 +428,7 @@ class SimRig:
                                    lambda m: self.states.append((json.loads(m.data)["step"], m.data)),
                                    qos_profile(STATE_TOPIC))
         assert self.ros.spin_until(
-            lambda: self.pub.get_subscription_count() == 1 and self.sim._phase == "waiting", SPIN_S)
+            lambda: self.pub.get_subscription_count() == 1 and self.sim.waiting_for_command, SPIN_S)
         self.ref = Plant(net, net.scenario())
         self.rng = np.random.default_rng(0)
         # a command held for the whole test: what the simulator must keep whatever arrives
@@ -455,9 +455,9 @@ class SimRig:
 
     def snapshot(self):
         s = self.sim.session
-        held = [(id(h), h.msg.valid_from_step, h.msg.valid_until_step) for h in s.commands._held]
+        held = [(id(h), h.msg.valid_from_step, h.msg.valid_until_step) for h in s.commands.held]
         return (s.step, s.plant.state.copy(), held,
-                len(s.records), self.sim._phase, self.sim.timeouts, len(self.states))
+                len(s.records), self.sim.waiting_for_command, self.sim.timeouts, len(self.states))
 
     def assert_unchanged(self, snap):
         now = self.snapshot()
@@ -564,9 +564,8 @@ def test_a_flood_of_future_commands_does_not_evict_the_one_in_force(sim_rig):
     for i in range(40):
         rig.sim._on_command(rig.String(data=rig.command(rig.random_command(), k + 1000 + i, until=k + 2000)))
     assert rig.sim.session.commands.command_for(k) is held
-    assert len(accepted._held) <= 16
-    # tidy up: the far-future ones must not disturb the rest of the module
-    accepted._held = [h for h in accepted._held if h.msg.valid_from_step < k + 1000]
+    assert len(accepted.held) <= 16
+    # a command for the next step is still taken: the far-future ones give way to it
     rig.apply(rig.random_command())
 
 

@@ -65,6 +65,11 @@ class CommandHolder:
         """A command computed for exactly this step has arrived (what lock-step waits for)."""
         return any(h.msg.valid_from_step == step for h in self._held)
 
+    @property
+    def held(self) -> tuple[HeldCommand, ...]:
+        """The commands kept, by valid_from_step."""
+        return tuple(self._held)
+
     def latest_start(self) -> int | None:
         """valid_from_step of the latest command held; None if none is."""
         return self._held[-1].msg.valid_from_step if self._held else None
