@@ -51,11 +51,15 @@ def tiny_dict() -> dict:
     return d
 
 
-@pytest.fixture(scope="module")
-def config(tmp_path_factory):
+def write_tiny_config(tmp_path_factory):
     path = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
     path.write_text(yaml.safe_dump(tiny_dict(), sort_keys=False))
     return path
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory):
+    return write_tiny_config(tmp_path_factory)
 
 
 def argv(config, out, *extra):

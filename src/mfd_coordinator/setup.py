@@ -19,7 +19,7 @@ setup(
     install_requires=["setuptools", "numpy", "scipy", "cvxpy", "clarabel", "highspy"],
     extras_require={
         "bags": ["rosbags"],  # the recorder, replay and mfd-suite
-        "experiments": ["matplotlib", "tqdm"],  # mfd-experiment, mfd-report
+        "experiments": ["matplotlib", "tqdm", "dask", "distributed"],  # mfd-experiment (--executor dask), mfd-report
         "tools": ["rosbags"],  # mfd-bench, mfd-robustness (they start suites)
     },
     zip_safe=False,

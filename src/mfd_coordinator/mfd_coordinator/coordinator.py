@@ -32,7 +32,7 @@ from mfd_sim.metrics import RunMetrics
 from mfd_sim.model import demand_series
 from mfd_sim.network import Network, Scenario
 from mfd_sim.plant import Plant, PlantState, StepRecord
-from mfd_sim.runner import Decision, RunTrace, run
+from mfd_sim.runner import Decision, RunTrace, Steppable, run
 
 
 @dataclass
@@ -174,11 +174,22 @@ class Coordinator:
         return Decision(self._default, st)
 
 
-def controller(coord: Coordinator, scenario: Scenario):
-    """`coord` as `mfd_sim.runner.run`'s controller, forecasting the scenario's demand exactly."""
+Observe = Callable[[PlantState, np.ndarray], tuple[PlantState, np.ndarray]]
+
+
+def controller(coord: Coordinator, scenario: Scenario, observe: Observe | None = None):
+    """`coord` as `mfd_sim.runner.run`'s controller, forecasting the scenario's demand profile.
+
+    `observe(state, forecast) -> (state, forecast)`: what the coordinator is
+    given instead of the plant's state and the exact profile (measurement
+    noise, forecast error: `mfd_sim.uncertainty.Observation`); None: those.
+    """
 
     def decide(state: PlantState) -> Decision:
-        return coord.step(state, demand_series(coord.net, scenario, state.step, coord.horizon))
+        forecast = demand_series(coord.net, scenario, state.step, coord.horizon)
+        if observe is not None:
+            state, forecast = observe(state, forecast)
+        return coord.step(state, forecast)
 
     return decide
 
@@ -227,15 +238,20 @@ def run_closed_loop(
     max_steps: int | None = None,
     on_step=None,
     coordinator: Coordinator | None = None,
+    plant: Steppable | None = None,
+    observe: Observe | None = None,
 ) -> ClosedLoopResult:
     """Rolling horizon on the plant: measure, solve every `control_period` steps, apply.
 
     From an empty network until every vehicle has exited (or `max_steps`);
     `on_step(record, status)` after every step.  `coordinator`, if given,
-    replaces the one built from the settings.
+    replaces the one built from the settings; `plant` (default: `Plant(net,
+    scenario)`, empty) and `observe` (see `controller`) put the coordinator
+    in a world that is not its model (`mfd_sim.uncertainty`).
     """
     coord = coordinator or Coordinator(net, problem, solver, control_period, execution)
-    return result_of(run(Plant(net, scenario), controller(coord, scenario), max_steps, on_step), coord)
+    plant = plant if plant is not None else Plant(net, scenario)
+    return result_of(run(plant, controller(coord, scenario, observe), max_steps, on_step), coord)
 
 
 def open_loop_coordinator(net: Network, strategy: str, horizon: int | None, solver: SolverSettings | None):
@@ -251,12 +267,16 @@ def run_open_loop(
     horizon: int | None = None,
     solver: SolverSettings | None = None,
     on_step=None,
+    plant: Steppable | None = None,
+    observe: Observe | None = None,
 ) -> ClosedLoopResult:
     """One solve over the whole run (demand known, hard EV fulfilment), its plan executed on the plant.
 
     `horizon` defaults to the run length `max_run_min`: every EV that
     requested entry must be connected by its end (eq. C_fulfillment).  After
-    the plan ends the plant gets its default command.
+    the plan ends the plant gets its default command.  `plant`, `observe`:
+    as in `run_closed_loop`.
     """
     coord = open_loop_coordinator(net, strategy, horizon, solver)
-    return result_of(run(Plant(net, scenario), controller(coord, scenario), None, on_step), coord)
+    plant = plant if plant is not None else Plant(net, scenario)
+    return result_of(run(plant, controller(coord, scenario, observe), None, on_step), coord)

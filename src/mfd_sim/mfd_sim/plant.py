@@ -185,6 +185,10 @@ class Plant:
     def default(self) -> PlantCommand:
         return self._default
 
+    def outflow(self, n: np.ndarray) -> np.ndarray:
+        """(R, D, G) vehicles each layer can send this step: its share of the region's MFD outflow."""
+        return sending_flow(self.net, n)
+
     def demand(self, k: int) -> np.ndarray:
         net = self.net
         if self.scenario is None:
@@ -213,7 +217,7 @@ class Plant:
         # 2. MFD outflow, shared in proportion to vehicles, split by the command
         n_hat = s.n.sum(axis=(1, 2))
         rho_hat = n_hat / net.length_km
-        out = sending_flow(net, s.n)
+        out = self.outflow(s.n)
         to_edge = out[self._src] * cmd.route
         to_station = out * cmd.charge
         to_exit = np.zeros_like(out)

@@ -4,7 +4,10 @@
                    [--strategies proposed,wdm,nc,sp] [--mode mpc|open-loop|mpc-lp|open-loop-lp]
                    [--horizon H] [--control-period M] [--solver ROUTE]
                    [--time-limit S] [--jobs N] [--seed S] [--max-steps K]
-                   [--no-progress] [--no-figures] --out DIR
+                   [--replications N] [--demand-noise none|poisson|lognormal] [--demand-cv CV]
+                   [--forecast-bias B] [--forecast-cv CV] [--mfd-scale Q,C,J] [--mfd-region-cv CV]
+                   [--mfd-scatter-cv CV] [--measurement-cv CV] [--executor local|dask]
+                   [--scheduler tcp://HOST:PORT] [--no-progress] [--no-figures] --out DIR
 
     mfd-report DIR [--check] [--figures]
 
@@ -15,6 +18,7 @@ Exit status: 0 all runs done, 1 a run failed (or --check found a mismatch),
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -25,6 +29,7 @@ from mfd_coordinator.experiments import figures as figs
 from mfd_coordinator.experiments.outputs import (
     CONFIG_COPY,
     MODEL_COLUMNS,
+    code_fingerprint,
     command_line,
     git_revision,
     load_trajectory,
@@ -33,6 +38,7 @@ from mfd_coordinator.experiments.outputs import (
     package_versions,
     read_metrics_csv,
     row_from_trajectory,
+    row_key,
     save_trajectory,
     sha256_text,
     trajectory_path,
@@ -40,11 +46,13 @@ from mfd_coordinator.experiments.outputs import (
     write_json,
     write_metrics,
 )
-from mfd_coordinator.experiments.runs import MODES, RunSpec, run_all, seed_everything
+from mfd_coordinator.experiments.runs import EXECUTORS, MODES, RunOutput, RunSpec, run_all, seed_everything
+from mfd_coordinator.experiments.summary import write_summary
 from mfd_coordinator.lp.plan import EXECUTIONS
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import ROUTES
 from mfd_sim.network import ConfigError, load_network, packaged_config
+from mfd_sim.uncertainty import DEMAND_NOISES, Uncertainty
 
 DEFAULT_CONTROL_PERIOD = 1
 
@@ -71,6 +79,27 @@ def _positive_float(text: str) -> float:
     if not v > 0 or math.isinf(v):
         raise argparse.ArgumentTypeError(f"must be positive, got {text}")
     return v
+
+
+def _cv(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v >= 0 or math.isinf(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return v
+
+
+def _scale(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"three numbers Q,C,J expected, got {text!r}") from None
+    if len(values) != 3 or not all(v > 0 and not math.isinf(v) for v in values):
+        raise argparse.ArgumentTypeError(f"three factors > 0 (q_c, rho_c, rho_J) expected, got {text!r}")
+    return values
 
 
 def _names(text: str) -> list[str]:
@@ -127,7 +156,35 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed for anything random (default: 0)")
     ap.add_argument("--max-steps", type=_positive_int, metavar="K",
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
-    ap.add_argument("--out", required=True, metavar="DIR", help="output directory (created; files in it are replaced)")
+    ap.add_argument("--replications", type=_positive_int, default=1, metavar="N",
+                    help="run every (scenario, strategy) N times, replication k with the draws of seed (S, k), the "
+                    "same for every strategy; writes summary.csv / summary.md / paired.csv and spread.png (default 1)")
+    unc = ap.add_argument_group("uncertainty (all off by default; docs/experiments.md, mfd_sim/uncertainty.py)")
+    unc.add_argument("--demand-noise", choices=DEMAND_NOISES, default="none",
+                     help="arrivals per step and (o, d, l): Poisson counts around the profile, or the profile times a "
+                     "lognormal factor of relative noise --demand-cv (default none)")
+    unc.add_argument("--demand-cv", type=_cv, default=0.0, metavar="CV",
+                     help="--demand-noise lognormal: its relative noise")
+    unc.add_argument("--forecast-bias", type=float, default=0.0, metavar="B",
+                     help="the coordinator's forecast is the profile times (1 + B) (default 0)")
+    unc.add_argument("--forecast-cv", type=_cv, default=0.0, metavar="CV",
+                     help="relative forecast noise one step ahead, growing with the square root of the lead "
+                     "(default 0)")
+    unc.add_argument("--mfd-scale", type=_scale, default=(1.0, 1.0, 1.0), metavar="Q,C,J",
+                     help="the plant's MFD: q_c, rho_c and rho_J times these factors (default 1,1,1)")
+    unc.add_argument("--mfd-region-cv", type=_cv, default=0.0, metavar="CV",
+                     help="the plant's q_c per region times a factor of this relative noise, drawn once a run")
+    unc.add_argument("--mfd-scatter-cv", type=_cv, default=0.0, metavar="CV",
+                     help="each step, each region's MFD outflow scattered around the curve by this relative noise")
+    unc.add_argument("--measurement-cv", type=_cv, default=0.0, metavar="CV",
+                     help="relative noise on the vehicle counts of the state the coordinator receives")
+    ap.add_argument("--executor", choices=EXECUTORS, default="local",
+                    help="local: worker processes (--jobs); dask: a Dask cluster, --scheduler's or a LocalCluster "
+                    "of --jobs workers started here (default local)")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="--executor dask: a running scheduler, e.g. tcp://HOST:8786 (default: a LocalCluster)")
+    ap.add_argument("--out", required=True, metavar="DIR",
+                    help="output directory (created; runs already saved in it with the same options are not run again)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     return ap
@@ -151,23 +208,55 @@ def _resolve(args) -> tuple:
     if args.mode.startswith("mpc") and args.control_period > plan_steps:
         raise UsageError(f"--control-period: {args.control_period} steps, more than the LP's {plan_steps} one-step "
                          "stages (--fine-steps): a held plan executes only one-step stages")
-    return config_path, net, scenarios
+    try:
+        uncertainty = Uncertainty(args.demand_noise, args.demand_cv, args.forecast_bias, args.forecast_cv,
+                                  args.mfd_scale, args.mfd_region_cv, args.mfd_scatter_cv, args.measurement_cv)
+    except ValueError as err:
+        raise UsageError(f"--{str(err).split(':')[0].replace('_', '-')}: {str(err).partition(': ')[2]}") from None
+    if uncertainty.active and args.mode.endswith("-lp"):
+        raise UsageError(f"--mode {args.mode}: the LP's own model has no uncertainty (use mpc or open-loop)")
+    if uncertainty.active and args.seed < 0:
+        raise UsageError(f"--seed: must be >= 0 with uncertainty (it seeds the draws), got {args.seed}")
+    if args.scheduler and args.executor != "dask":
+        raise UsageError("--scheduler: only with --executor dask")
+    return config_path, net, scenarios, uncertainty
+
+
+def saved_outputs(out: Path, specs: list[RunSpec], fingerprint: str) -> dict[str, RunOutput]:
+    """The runs of `specs` already saved in `out` with the same spec, network file and code (a sweep resumes).
+
+    `fingerprint`: of the network file's text and the code (`run_fingerprint`).
+    """
+    found = {}
+    for spec in specs:
+        path = trajectory_path(out, spec.scenario, spec.strategy, spec.replication)
+        if not path.is_file():
+            continue
+        try:
+            traj = load_trajectory(path)
+        except (OSError, ValueError):  # a file cut short: run it again
+            continue
+        if traj.get("spec") == spec.as_json() and traj.get("fingerprint") == fingerprint and "row" in traj:
+            found[spec.key] = RunOutput(spec, json.loads(traj["row"]), traj)
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config_path, net, scenarios = _resolve(args)
+        config_path, net, scenarios, uncertainty = _resolve(args)
     except (ConfigError, UsageError) as err:
         print(f"mfd-experiment: {err}", file=sys.stderr)
         return 2
     seed_everything(args.seed)
     horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
+    reps = [None] if args.replications == 1 else list(range(args.replications))
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps,
-                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations)
+                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep, uncertainty)
         for sc in scenarios
         for st in args.strategies
+        for rep in reps
     ]
     jobs = args.jobs or min(usable_cpus(), len(specs))
     out = Path(args.out)
@@ -195,6 +284,10 @@ def main(argv: list[str] | None = None) -> int:
             "jobs": jobs,
             "seed": args.seed,
             "max_steps": args.max_steps,
+            "replications": args.replications,
+            "uncertainty": uncertainty.as_dict(),
+            "executor": args.executor,
+            "scheduler": args.scheduler,
         },
         "seed": args.seed,
         "config": {"source": str(config_path), "copy": CONFIG_COPY, "sha256": sha256_text(config_text),
@@ -209,17 +302,33 @@ def main(argv: list[str] | None = None) -> int:
     }
     write_json(out / "run_info.json", info)
 
+    fingerprint = sha256_text(config_text + code_fingerprint())[:16]
+
     def save(o):
         if o.trajectory is not None:
-            save_trajectory(trajectory_path(out, o.spec.scenario, o.spec.strategy), o.trajectory)
+            path = trajectory_path(out, o.spec.scenario, o.spec.strategy, o.spec.replication)
+            save_trajectory(path, {**o.trajectory, "fingerprint": fingerprint})
 
     t0 = time.perf_counter()
-    outputs = run_all(net, specs, jobs=jobs, progress=not args.no_progress, on_done=save)
+    saved = saved_outputs(out, specs, fingerprint)
+    todo = [s for s in specs if s.key not in saved]
+    if saved:
+        print(f"mfd-experiment: {len(saved)} of {len(specs)} runs already in {out}, not run again", file=sys.stderr)
+    ran = run_all(net, todo, jobs=jobs, progress=not args.no_progress, on_done=save, executor=args.executor,
+                  scheduler=args.scheduler) if todo else []
+    by_key = {**saved, **{o.spec.key: o for o in ran}}
+    outputs = [by_key[s.key] for s in specs]
     rows = [o.row for o in outputs]
     write_metrics(out, rows)
+    if args.replications > 1:
+        write_summary(out, rows)
     if not args.no_figures:
-        runs = {(o.spec.scenario, o.spec.strategy): o.trajectory for o in outputs}
-        figs.all_figures(out, net, rows, runs, scenarios, args.strategies)
+        # the figures of single runs show replication 0 of a sweep
+        runs = {(o.spec.scenario, o.spec.strategy): o.trajectory for o in outputs if not o.spec.replication}
+        first = [r for r in rows if not r.get("replication")]
+        figs.all_figures(out, net, first, runs, scenarios, args.strategies)
+        if args.replications > 1:
+            figs.spread_figure(out / "spread.png", rows, scenarios, args.strategies, net)
     failed = [o for o in outputs if o.error]
     info["finished_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     info["wall_time_s"] = time.perf_counter() - t0
@@ -228,8 +337,9 @@ def main(argv: list[str] | None = None) -> int:
     for o in failed:
         print(f"mfd-experiment: {o.spec.label} failed: {o.error}\n{o.traceback}", file=sys.stderr)
     if not args.no_progress:
-        print(markdown_table(rows))
+        print(markdown_table(rows) if args.replications == 1 else (out / "summary.md").read_text())
         print(f"\nwrote {out}/metrics.csv, metrics.json, metrics.md, run_info.json, runs/*.npz"
+              + (", summary.csv, summary.md, paired.csv" if args.replications > 1 else "")
               + ("" if args.no_figures else ", *.png"))
     return 1 if failed else 0
 
@@ -237,28 +347,31 @@ def main(argv: list[str] | None = None) -> int:
 # -- mfd-report ---------------------------------------------------------------------
 
 
-def recompute_rows(out: Path) -> list[dict]:
-    """The metrics table recomputed from the trajectories saved in `out`."""
+def saved_trajectories(out: Path) -> list[dict]:
+    """The trajectories saved in `out`, in the order of its run_info.json (else by file name)."""
     out = Path(out)
     keys = None
     info_path = out / "run_info.json"
     if info_path.is_file():
-        import json
-
         keys = json.loads(info_path.read_text()).get("runs")
     paths = [out / "runs" / f"{k}.npz" for k in keys] if keys else sorted((out / "runs").glob("*.npz"))
-    return [row_from_trajectory(load_trajectory(p)) for p in paths if p.is_file()]
+    return [load_trajectory(p) for p in paths if p.is_file()]
+
+
+def recompute_rows(out: Path) -> list[dict]:
+    """The metrics table recomputed from the trajectories saved in `out`."""
+    return [row_from_trajectory(t) for t in saved_trajectories(out)]
 
 
 def compare_rows(table: list[dict], recomputed: list[dict], rtol: float = 1e-9, atol: float = 1e-9) -> list[str]:
     """Differences between the table and the recomputed rows in the model and
     solver-time columns (wall-clock columns excepted)."""
     problems = []
-    rec = {(r["scenario"], r["strategy"]): r for r in recomputed}
+    rec = {row_key(r): r for r in recomputed}
     for r in table:
         if r.get("error"):
             continue
-        k = (r["scenario"], r["strategy"])
+        k = row_key(r)
         if k not in rec:
             problems.append(f"{k}: no saved trajectory")
             continue
@@ -304,11 +417,12 @@ def report_main(argv: list[str] | None = None) -> int:
         except ConfigError as err:
             print(f"mfd-report: {err}", file=sys.stderr)
             return 2
-        runs = {(r["scenario"], r["strategy"]): load_trajectory(trajectory_path(out, r["scenario"], r["strategy"]))
-                for r in rows}
+        runs = {(t["scenario"], t["strategy"]): t for t in saved_trajectories(out) if not t.get("replication", 0)}
         scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
         strategies = list(dict.fromkeys(r["strategy"] for r in rows))
-        figs.all_figures(out, net, rows, runs, scenarios, strategies)
+        figs.all_figures(out, net, [r for r in rows if not r.get("replication")], runs, scenarios, strategies)
+        if any(r.get("replication") for r in rows):
+            figs.spread_figure(out / "spread.png", rows, scenarios, strategies, net)
         print(f"figures redrawn in {out}")
     return status
 

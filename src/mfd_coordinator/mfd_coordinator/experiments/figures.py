@@ -373,6 +373,44 @@ def network_figure(path: Path, net: Network):
     return _save(fig, path)
 
 
+# -- spread.png (replications) ----------------------------------------------------------
+
+
+def spread_figure(path: Path, rows: list[dict], scenarios: list[str], strategies: list[str],
+                  net: Network | None = None) -> Path:
+    """Average total time per vehicle over the replications: a box per strategy, every replication a dot."""
+    ok = [r for r in rows if not r.get("error")]
+    n = max(1, len(scenarios))
+    fig, axes = plt.subplots(1, n, figsize=(max(3.6, 1.1 * len(strategies) + 1.2) * n, 4.2), squeeze=False)
+    for c, sc in enumerate(scenarios):
+        ax = axes[0, c]
+        data = [[r["avg_total_min"] for r in ok if r["scenario"] == sc and r["strategy"] == st] for st in strategies]
+        shown = [i for i, d in enumerate(data) if d]
+        if shown:
+            box = ax.boxplot([data[i] for i in shown], positions=shown, widths=0.5, patch_artist=True,
+                             showfliers=False, medianprops={"color": "black"})
+            for patch, i in zip(box["boxes"], shown):
+                patch.set_facecolor(_colour(strategies[i], i))
+                patch.set_alpha(0.35)
+            for i in shown:
+                jitter = np.linspace(-0.12, 0.12, len(data[i])) if len(data[i]) > 1 else np.zeros(1)
+                ax.plot(i + jitter, data[i], "o", ms=3.5, color=_colour(strategies[i], i))
+        for i, d in enumerate(data):
+            if not d:
+                ax.text(i, 0.5, "n/a", ha="center", transform=ax.get_xaxis_transform(), color="0.4")
+        ax.set_xticks(range(len(strategies)))
+        ax.set_xticklabels([f"{_label(st)}\n(n = {len(d)})" for st, d in zip(strategies, data)])
+        ax.set_xlim(-0.6, len(strategies) - 0.4)
+        ax.set_title(_scenario_title(net, sc))
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_axisbelow(True)
+        if c == 0:
+            ax.set_ylabel("average total time per vehicle [min]")
+    fig.suptitle("Spread over the replications (same seeds for every strategy)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def all_figures(out: Path, net: Network, rows: list[dict], runs: dict, scenarios: list[str],
                 strategies: list[str]) -> list[Path]:
     out = Path(out)

@@ -2,10 +2,11 @@
 
 IndexMap of an output directory::
 
-    DIR/metrics.csv, metrics.json, metrics.md   one row per (scenario, strategy)
+    DIR/metrics.csv, metrics.json, metrics.md   one row per (scenario, strategy[, replication])
+    DIR/summary.csv, summary.md, paired.csv     with --replications: statistics over them (summary.py)
     DIR/run_info.json                           command, options, seed, git, versions, machine
     DIR/config.yaml                             the network file the runs used (verbatim copy)
-    DIR/runs/<scenario>__<strategy>.npz         per-step trajectory of every run
+    DIR/runs/<scenario>__<strategy>[__r<k>].npz per-step trajectory of every run (replication k)
     DIR/*.png                                   figures (see figures.py)
 
 `metrics_from_trajectory` recomputes the model metrics of a row from its saved
@@ -36,7 +37,7 @@ CONFIG_COPY = "config.yaml"
 # Table columns, in order.  MODEL_COLUMNS are determined by the model and the
 # options (identical for the same config and seed); TIMING_COLUMNS are wall
 # clock and differ from run to run.
-KEY_COLUMNS = ["scenario", "strategy", "mode", "horizon", "control_period", "solver"]
+KEY_COLUMNS = ["scenario", "strategy", "replication", "mode", "horizon", "control_period", "solver"]
 MODEL_COLUMNS = [
     "steps",
     "all_exited",
@@ -69,7 +70,7 @@ TIMING_COLUMNS = [
 ]
 COLUMNS = KEY_COLUMNS + MODEL_COLUMNS + TIMING_COLUMNS + ["error"]
 
-_INT_COLUMNS = {"horizon", "control_period", "steps", "solves", "solver_failures"}
+_INT_COLUMNS = {"replication", "horizon", "control_period", "steps", "solves", "solver_failures"}
 _BOOL_COLUMNS = {"all_exited"}
 _STR_COLUMNS = {"scenario", "strategy", "mode", "solver", "error"}
 
@@ -101,12 +102,18 @@ TRAJECTORY_KEYS = (
 FAILED_SOURCES = ("fallback-plan", "default")  # a solve that gave no usable plan
 
 
-def run_key(scenario: str, strategy: str) -> str:
-    return f"{scenario}__{strategy}"
+def run_key(scenario: str, strategy: str, replication: int | None = None) -> str:
+    """A run's name: scenario and strategy, and its replication in a sweep of several."""
+    return f"{scenario}__{strategy}" if replication is None else f"{scenario}__{strategy}__r{replication}"
 
 
-def trajectory_path(out: Path, scenario: str, strategy: str) -> Path:
-    return Path(out) / RUNS_DIR / f"{run_key(scenario, strategy)}.npz"
+def row_key(row: dict) -> tuple:
+    """(scenario, strategy, replication) of a table row."""
+    return row["scenario"], row["strategy"], int(row.get("replication") or 0)
+
+
+def trajectory_path(out: Path, scenario: str, strategy: str, replication: int | None = None) -> Path:
+    return Path(out) / RUNS_DIR / f"{run_key(scenario, strategy, replication)}.npz"
 
 
 def save_trajectory(path: Path, traj: dict) -> None:
@@ -201,6 +208,7 @@ def conservation_from_trajectory(traj: dict) -> float:
 def row_from_trajectory(traj: dict) -> dict:
     """A full table row (keys, model and solver-time columns) from a trajectory file."""
     row = {k: traj[k] for k in ("scenario", "strategy", "mode", "horizon", "control_period", "solver")}
+    row["replication"] = int(traj.get("replication", 0))
     row.update(metrics_from_trajectory(traj))
     row["build_time_s"] = float(traj.get("build_time_s", float("nan")))
     row["wall_time_s"] = float(traj.get("wall_time_s", float("nan")))
@@ -338,6 +346,22 @@ def git_revision(where: Path | None = None) -> dict:
         return {"revision": None, "dirty": None}
     status = git("status", "--porcelain", "--untracked-files=no")
     return {"revision": rev, "dirty": bool(status) if status is not None else None}
+
+
+def code_fingerprint() -> str:
+    """What the results depend on besides the options: the source revision and any uncommitted change to it.
+
+    Outside a git checkout, the installed package versions stand for it.
+    """
+    where = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10)
+        diff = subprocess.run(["git", "-C", str(where), "diff", "HEAD"], capture_output=True, text=True, timeout=30)
+        text = rev.stdout + diff.stdout if rev.returncode == 0 else json.dumps(package_versions(), sort_keys=True)
+    except (OSError, subprocess.SubprocessError):
+        text = json.dumps(package_versions(), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _cpu_model() -> str:

@@ -10,6 +10,7 @@ solver time per step in the postfix); workers only send progress messages.
 from __future__ import annotations
 
 import dataclasses
+import json
 import multiprocessing as mp
 import os
 import queue as queue_mod
@@ -30,6 +31,7 @@ from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
 from mfd_sim.metrics import trajectory_arrays
 from mfd_sim.network import Network
 from mfd_sim.runner import everyone_exited
+from mfd_sim.uncertainty import Observation, UncertainPlant, Uncertainty
 
 # mpc-lp / open-loop-lp: the same runs on the LP's own model instead of the plant (lp_model.py)
 MODES = ("mpc", "open-loop", "mpc-lp", "open-loop-lp")
@@ -50,14 +52,24 @@ class RunSpec:
     fine_steps: int | None = None  # mpc: the LP's stages (ProblemSettings); None: one step each
     coarse_step: int = 1
     warm_iteration_limit: int | None = None  # route highs; None: the solver's default
+    # a sweep of several replications numbers them (0, 1, ...); None: the one run of its kind
+    replication: int | None = None
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)  # mfd_sim.uncertainty; off by default
 
     @property
     def key(self) -> str:
-        return run_key(self.scenario, self.strategy)
+        return run_key(self.scenario, self.strategy, self.replication)
 
     @property
     def label(self) -> str:
-        return f"{self.scenario}/{self.strategy}"
+        rep = "" if self.replication is None else f"#{self.replication}"
+        return f"{self.scenario}/{self.strategy}{rep}"
+
+    def as_json(self) -> str:
+        """The spec as text: a saved run whose spec equals this one need not run again."""
+        d = dataclasses.asdict(self)
+        d["uncertainty"] = self.uncertainty.as_dict()
+        return json.dumps(d, sort_keys=True)
 
 
 @dataclass
@@ -105,6 +117,22 @@ def _step_arrays(statuses: list, steps: int) -> dict:
             "solve_method": method.astype(str)}
 
 
+def world(net: Network, spec: RunSpec):
+    """The plant and the coordinator's view of it under the spec's uncertainty; (None, None): the model itself."""
+    unc = spec.uncertainty
+    if not unc.active:
+        return None, None
+    if spec.mode.endswith("-lp"):
+        raise ValueError(f"uncertainty: the LP's own model (mode {spec.mode}) has none; use mpc or open-loop")
+    if spec.seed < 0:
+        raise ValueError(f"seed: must be >= 0 with uncertainty (it seeds the draws), got {spec.seed}")
+    rep = spec.replication or 0
+    scenario = net.scenario(spec.scenario)
+    plant = UncertainPlant(net, scenario, unc, spec.seed, rep) if unc.changes_plant else None
+    observe = Observation(net, unc, spec.seed, rep) if unc.changes_observation else None
+    return plant, observe
+
+
 def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     """Run one spec to the end on the plant; `report(event, **data)` gets progress."""
     report = report or (lambda *a, **k: None)
@@ -132,7 +160,9 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         problem = ProblemSettings(horizon=horizon, strategy=spec.strategy, fine_steps=spec.fine_steps,
                                   coarse_step=spec.coarse_step)
         if spec.mode == "mpc":
-            res = run_closed_loop(net, scenario, problem, solver, spec.control_period, spec.execution, limit, on_step)
+            plant, observe = world(net, spec)
+            res = run_closed_loop(net, scenario, problem, solver, spec.control_period, spec.execution, limit, on_step,
+                                  plant=plant, observe=observe)
         else:  # on the LP's own model the measured state is the predicted one: no execution choice
             res = run_on_lp_model(net, scenario, problem, solver, spec.control_period, limit, on_step)
     else:
@@ -141,8 +171,11 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
             run_net = dataclasses.replace(net, max_run_min=limit * net.sampling_time_s / 60.0)
         horizon = int(spec.horizon or run_net.max_steps)
         report("solving", horizon=horizon)
-        run = run_open_loop if spec.mode == "open-loop" else run_open_loop_on_lp_model
-        res = run(run_net, scenario, spec.strategy, horizon, solver, on_step=on_step)
+        if spec.mode == "open-loop":
+            plant, observe = world(run_net, spec)
+            res = run_open_loop(run_net, scenario, spec.strategy, horizon, solver, on_step, plant, observe)
+        else:
+            res = run_open_loop_on_lp_model(run_net, scenario, spec.strategy, horizon, solver, on_step=on_step)
     wall = time.perf_counter() - t0
 
     m = res.metrics.as_dict()
@@ -155,6 +188,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     row = {
         "scenario": spec.scenario,
         "strategy": spec.strategy,
+        "replication": spec.replication or 0,
         "mode": spec.mode,
         "horizon": horizon,
         "control_period": spec.control_period if spec.mode.startswith("mpc") else horizon,
@@ -180,6 +214,8 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         # run metadata (0-d arrays)
         "scenario": spec.scenario,
         "strategy": spec.strategy,
+        "replication": spec.replication or 0,
+        "spec": spec.as_json(),
         "mode": spec.mode,
         "horizon": horizon,
         "control_period": row["control_period"],
@@ -190,6 +226,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         "region_ids": np.array([str(r) for r in net.region_ids]),
         "build_time_s": float(res.build_time_s),
         "wall_time_s": wall,
+        "row": json.dumps(row),  # the table row as made, for a sweep that resumes
     }
     report("done")
     return RunOutput(spec, row, traj)
@@ -199,6 +236,7 @@ def failed_output(spec: RunSpec, err: BaseException, tb: str = "") -> RunOutput:
     row = {
         "scenario": spec.scenario,
         "strategy": spec.strategy,
+        "replication": spec.replication or 0,
         "mode": spec.mode,
         "horizon": spec.horizon,
         "control_period": spec.control_period,
@@ -310,22 +348,112 @@ def _init_worker(q, limit_threads: bool) -> None:
             os.environ.setdefault(var, "1")
 
 
-def _worker(net: Network, spec: RunSpec) -> RunOutput:
+def _worker(net: Network, spec: RunSpec, execute) -> RunOutput:
     def report(event, **data):
         try:
             _QUEUE.put_nowait((spec.key, spec.label, event, data))
         except Exception:  # noqa: BLE001 -- progress is best effort
             pass
 
-    return safe_execute(net, spec, report)
+    return execute(net, spec, report)
 
 
-def run_all(net: Network, specs: list[RunSpec], jobs: int = 1, progress: bool = True, on_done=None) -> list[RunOutput]:
-    """Run every spec (in `jobs` processes); returns outputs in the order of `specs`.
+EXECUTORS = ("local", "dask")
 
-    `on_done(output)` is called in the main process as each run finishes (to
-    save its trajectory at once).
+
+def _run_in_processes(net: Network, specs: list[RunSpec], jobs: int, board: ProgressBoard, done,
+                      execute) -> list[RunSpec]:
+    """The specs in `jobs` spawned worker processes; returns those lost to a broken pool (a worker died)."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")  # no fork of a process with solver threads
+    q = ctx.Queue()
+    lost = []
+    with ProcessPoolExecutor(
+        max_workers=min(jobs, len(specs)), mp_context=ctx, initializer=_init_worker, initargs=(q, True)
+    ) as ex:
+        futures = {ex.submit(_worker, net, spec, execute): spec for spec in specs}
+        pending = set(futures)
+
+        def drain():
+            while True:
+                try:
+                    key, label, ev, data = q.get_nowait()
+                except queue_mod.Empty:
+                    return
+                board.handle(key, label, ev, data)
+
+        while pending:
+            finished, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+            drain()
+            for f in finished:
+                spec = futures[f]
+                try:
+                    out = f.result()
+                except BrokenProcessPool:
+                    lost.append(spec)
+                    continue
+                except Exception as err:  # noqa: BLE001 -- reported in the run's row
+                    out = failed_output(spec, err, traceback.format_exc())
+                done(out)
+    return lost
+
+
+def _run_on_dask(net: Network, specs: list[RunSpec], jobs: int, scheduler: str | None, execute, done) -> None:
+    """Every spec as a task of a Dask cluster: `scheduler`'s, or a LocalCluster of `jobs` worker processes."""
+    import uuid
+
+    import dask
+    from distributed import Client, LocalCluster, as_completed
+
+    # a run whose worker dies is reported in its row, not retried on another
+    # worker that the same run would kill too
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        cluster = None
+        if scheduler is None:
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(scheduler or cluster)
+        try:
+            shared = client.scatter(net, broadcast=True)
+            batch = uuid.uuid4().hex[:8]  # task keys unique on a long-lived cluster
+            futures = {client.submit(execute, shared, s, key=f"mfd-run-{batch}-{s.key}", pure=False): s for s in specs}
+            for fut in as_completed(futures):
+                spec = futures[fut]
+                try:
+                    out = fut.result()
+                except Exception as err:  # noqa: BLE001 -- e.g. KilledWorker: the run is reported, the rest go on
+                    out = failed_output(spec, err, traceback.format_exc())
+                done(out)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+
+def run_all(
+    net: Network,
+    specs: list[RunSpec],
+    jobs: int = 1,
+    progress: bool = True,
+    on_done=None,
+    executor: str = "local",
+    scheduler: str | None = None,
+    execute=None,
+) -> list[RunOutput]:
+    """Run every spec; returns outputs in the order of `specs`.
+
+    `executor`: ``local`` (the specs in this process, or in `jobs` worker
+    processes) or ``dask`` (a Dask cluster: the one at `scheduler`, e.g.
+    ``tcp://host:8786``, else a LocalCluster of `jobs` workers started here).
+    Every run is deterministic given its spec, so the rows are the same
+    whichever executor ran them.  `on_done(output)` is called in the main
+    process as each run finishes (to save its trajectory at once); a run
+    that raised, or whose worker died, comes back as a failed output.
+    `execute(net, spec, report=None) -> RunOutput` runs one spec (default:
+    `safe_execute`; it must be importable by the workers).
     """
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor: {executor!r} (one of {', '.join(EXECUTORS)})")
     board = ProgressBoard(specs, disable=not progress)
     outputs: dict[str, RunOutput] = {}
 
@@ -336,37 +464,21 @@ def run_all(net: Network, specs: list[RunSpec], jobs: int = 1, progress: bool = 
             on_done(out)
 
     try:
-        if jobs <= 1 or len(specs) <= 1:
+        execute = execute or safe_execute
+        if executor == "dask":
+            _run_on_dask(net, specs, jobs, scheduler, execute, done)
+        elif jobs <= 1 or len(specs) <= 1:
             for spec in specs:
                 report = lambda ev, _s=spec, **d: board.handle(_s.key, _s.label, ev, d)  # noqa: E731
-                done(safe_execute(net, spec, report))
+                done(execute(net, spec, report))
         else:
-            ctx = mp.get_context("spawn")  # no fork of a process with solver threads
-            q = ctx.Queue()
-            with ProcessPoolExecutor(
-                max_workers=min(jobs, len(specs)), mp_context=ctx, initializer=_init_worker, initargs=(q, True)
-            ) as ex:
-                futures = {ex.submit(_worker, net, spec): spec for spec in specs}
-                pending = set(futures)
-
-                def drain():
-                    while True:
-                        try:
-                            key, label, ev, data = q.get_nowait()
-                        except queue_mod.Empty:
-                            return
-                        board.handle(key, label, ev, data)
-
-                while pending:
-                    finished, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
-                    drain()
-                    for f in finished:
-                        spec = futures[f]
-                        try:
-                            out = f.result()
-                        except Exception as err:  # noqa: BLE001 -- e.g. a worker that died
-                            out = failed_output(spec, err, traceback.format_exc())
-                        done(out)
+            lost = _run_in_processes(net, specs, jobs, board, done, execute)
+            # a worker that died broke the pool and every run it still had: each of
+            # those again in a process of its own, so only the one that kills its
+            # process is reported failed
+            for spec in lost:
+                if _run_in_processes(net, [spec], 1, board, done, execute):
+                    done(failed_output(spec, RuntimeError("its worker process died (run alone, it died again)")))
     finally:
         board.close()
     return [outputs[s.key] for s in specs]
