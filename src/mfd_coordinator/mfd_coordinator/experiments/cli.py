@@ -71,24 +71,22 @@ def _positive_int(text: str) -> int:
     return v
 
 
-def _positive_float(text: str) -> float:
+def _float(text: str, low: float, inclusive: bool) -> float:
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0 or math.isinf(v):
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    if not (v >= low if inclusive else v > low) or math.isinf(v):
+        raise argparse.ArgumentTypeError(f"must be {'>=' if inclusive else '>'} {low:g} and finite, got {text}")
     return v
+
+
+def _positive_float(text: str) -> float:
+    return _float(text, 0.0, inclusive=False)
 
 
 def _cv(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v >= 0 or math.isinf(v):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
+    return _float(text, 0.0, inclusive=True)
 
 
 def _scale(text: str) -> tuple[float, float, float]:
