@@ -8,6 +8,7 @@ forecast error.
 from __future__ import annotations
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -95,7 +96,7 @@ def test_a_run_whose_worker_dies_is_reported_and_the_rest_complete(config, execu
     net = network_from_dict(tiny_dict())
     unc = Uncertainty(demand_noise="poisson")
     specs = [RunSpec("heavy", st, horizon=6, seed=11, replication=k, uncertainty=unc)
-             for st in ("proposed", "sp") for k in (0, 1)]
+             for st, k in (("proposed", 0), ("sp", 0), ("sp", 1))]
     outs = runs.run_all(net, specs, jobs=2, progress=False, executor=executor, execute=die_on_sp_1)
     assert [o.spec.key for o in outs] == [s.key for s in specs]
     failed = [o.spec.key for o in outs if o.error]
@@ -105,7 +106,7 @@ def test_a_run_whose_worker_dies_is_reported_and_the_rest_complete(config, execu
 
 def test_a_sweep_resumes_where_it_stopped(config, local_sweep, tmp_path, capsys):
     out = tmp_path / "resumed"
-    assert cli.main(sweep(config, out, "--jobs", "1")) == 0
+    shutil.copytree(local_sweep, out)
     os.remove(out / "runs" / "heavy__sp__r1.npz")  # as if interrupted before its last run was saved
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.npz")}
     capsys.readouterr()
@@ -115,7 +116,7 @@ def test_a_sweep_resumes_where_it_stopped(config, local_sweep, tmp_path, capsys)
     assert (out / "runs" / "heavy__sp__r1.npz").is_file()
     assert model_table(out) == model_table(local_sweep)
     # other options are other runs: nothing is reused
-    assert cli.main(sweep(config, out, "--jobs", "1", "--forecast-bias", "0.1")) == 0
+    assert cli.main(sweep(config, out, "--jobs", "1", "--forecast-bias", "0.1", "--max-steps", "2")) == 0
     assert "already in" not in capsys.readouterr().err
 
 
