@@ -37,11 +37,11 @@ def test_bench_routes_agree_and_csv_has_every_case(tmp_path, capsys):
 
 
 def test_case_stopped_at_wall_limit_keeps_sizes_and_shows_a_lower_bound():
-    # Clarabel needs minutes for the default case at H = 60; the wall limit stops it
-    out = run_case((4, 4), 60, "clarabel", reps=1, wall_limit=40.0)
-    row = _summary("route", (4, 4), 60, "clarabel", out)
-    assert "wall limit 40 s" in row["status"]
-    assert row["variables"] > 50_000 and row["re_solves"] == 0
+    # Clarabel needs minutes for the default case at H = 30 (about 250 s); the wall limit stops it
+    out = run_case((4, 4), 30, "clarabel", reps=1, wall_limit=20.0)
+    row = _summary("route", (4, 4), 30, "clarabel", out)
+    assert "wall limit 20 s" in row["status"]
+    assert row["variables"] > 40_000 and row["re_solves"] == 0
     assert str(row["first_solve_s"]).startswith(">") and float(row["first_solve_s"][1:]) > 0
 
 
