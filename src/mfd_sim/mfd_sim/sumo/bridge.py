@@ -1,0 +1,416 @@
+"""`SumoPlant`: SUMO stepped one sampling interval at a time, measured and commanded like the plant.
+
+It has the plant's shape (`net`, `scenario`, `state`, `step(command) -> StepRecord`), so
+`mfd_sim.runner.run` and the coordinator drive it unchanged.  No ROS.
+
+Every vehicle that requested entry is in exactly one place, kept in the bridge's own book
+and checked against SUMO every step:
+
+* **buffer** (`PlantState.buffer`): requested, not admitted yet, or admitted and waiting
+  for SUMO to find room to insert it (its insertion backlog);
+* **network** (`n`): driving; its region is the region of the last street it was on
+  (streets belong to the region they start from, junctions are passed in that street's
+  region), its group its charging demand (0 once it has charged);
+* **queue** (`queue`): parked in the queue area of a station;
+* **charging** (`release`): parked at a station's chargers, in the slot of the step its
+  parking ends;
+* **exited**: arrived at its destination street.
+
+The command, step by step (`PlantCommand`'s shares):
+
+* admission: of the vehicles waiting at an origin for (d, l), `admission` x waiting are
+  handed to SUMO this step (fractions carried to the next step); the rest stay in the
+  buffer, which is insertion held at the origin;
+* route guidance, charging and exit: when a vehicle enters a region (or departs, or leaves
+  a charger) it draws where it leaves the region for, with probabilities in proportion to
+  the command's shares of its layer: a neighbour j (then it is routed, fastest path, to
+  the boundary street into j that is quickest for its trip), the station of this region
+  (EVs with demand), or its destination street (group 0 in its destination region);
+* charging stations: an EV sent to a station gets a charger held for it if one is free
+  (and it draws "connect" by the `connect` share), else a place in the queue if there is
+  one; else it is turned back and draws again among the neighbours.  Queued EVs take the
+  chargers that free up, as many per step as the `queue_release` shares allow;
+* perimeter metering (shares summing to less than 1) is not applied: the shares are
+  renormalised, so a metered command moves vehicles as an unmetered one would (see
+  docs/sumo.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..command import PlantCommand, clamped_command, default_command, validate_command
+from ..plant import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
+from .scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
+
+BUFFER, PENDING, NETWORK, QUEUE, CHARGING, EXITED = "buffer", "pending", "network", "queue", "charging", "exited"
+QUEUE_PARK_S = 1e7  # a queued EV stays parked until the bridge releases it
+_ROAD = 0x50  # traci.constants.VAR_ROAD_ID
+
+_open = [False]  # libsumo runs one simulation per process
+
+
+@dataclass
+class _Veh:
+    trip: Trip
+    group: int
+    status: str = BUFFER
+    region: int = -1
+    edge: str = ""
+    decide: bool = False  # entered a region (or departed, or left a charger): choose where to go
+    wait_edge: str = ""  # decision deferred until it leaves this street
+    target: str = ""  # "exit", "edge", "charge", "queue"
+    station: int = -1
+    release_s: float = 0.0
+    queued_s: float = 0.0
+
+
+class SumoPlant:
+    """A SUMO run of `scn` (libsumo, in this process; one at a time).  Close it, or use `with`."""
+
+    def __init__(self, scn: SumoScenario, *, seed: int | None = None, teleport_s: float = 300.0,
+                 extra_args: tuple[str, ...] = ()):
+        import libsumo
+
+        if _open[0]:
+            raise RuntimeError("SumoPlant: libsumo runs one simulation per process; close the other one first")
+        if not teleport_s > 0 and teleport_s != -1:
+            raise ValueError(f"teleport_s: must be positive or -1 (never), got {teleport_s!r}")
+        self.ts = libsumo
+        self.scn = scn
+        self.net = scn.net
+        self.scenario = scn.scenario
+        net = self.net
+        self.state = empty_state(net)
+        self._seed = scn.seed if seed is None else seed
+        self._rng = np.random.default_rng(self._seed)
+        self._default = default_command(net)
+        self._cmd = self._default
+        self._ts = float(net.sampling_time_s)
+        O, D, G, R = len(net.origins), len(net.destinations), net.n_groups, net.n_regions
+        self._buffers = [[[deque() for _ in range(G)] for _ in range(D)] for _ in range(O)]
+        self._carry = np.zeros((O, D, G))
+        self._by_step: dict[int, list[Trip]] = {}
+        for tr in scn.trips:
+            self._by_step.setdefault(tr.step, []).append(tr)
+        self.vehicles: dict[str, _Veh] = {}
+        self._edges_from = [np.nonzero(net.edges[:, 0] == r)[0] for r in range(R)]
+        self._chargers_held = np.zeros(R, dtype=int)  # chargers held for EVs on their way
+        self._queue_held = np.zeros(R, dtype=int)
+        self._on_chargers: list[set] = [set() for _ in range(R)]
+        self._queued: list[deque] = [deque() for _ in range(R)]
+        self._release_budget = np.zeros(R)
+        self._live: set[str] = set()  # pending, network, queue, charging
+        self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0}
+        cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
+               "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
+               "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
+        libsumo.start(cmd)
+        _open[0] = True
+
+    # -- life cycle ---------------------------------------------------------
+
+    def close(self) -> None:
+        if _open[0]:
+            self.ts.close()
+            _open[0] = False
+
+    def __enter__(self) -> "SumoPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def default(self) -> PlantCommand:
+        return self._default
+
+    @property
+    def sim_time_s(self) -> float:
+        return float(self.ts.simulation.getTime())
+
+    # -- one step -----------------------------------------------------------
+
+    def step(self, command: PlantCommand | None = None) -> StepRecord:
+        net, s = self.net, self.state
+        k = s.step
+        cmd = self._default
+        if command is not None:
+            validate_command(net, command)
+            cmd = clamped_command(net, command)
+        self._cmd = cmd
+        tally = dict(demand=0, admitted=0, exited=0, transferred=0, connected=0, released=0, turned_back=0)
+        self._tally = tally
+        self._exits = np.zeros(len(net.destinations))
+
+        for tr in self._by_step.get(k, ()):
+            self.vehicles[tr.vid] = _Veh(tr, tr.group)
+            self._buffers[tr.origin][tr.dest][tr.group].append(tr)
+            tally["demand"] += 1
+        self._admit(cmd, k)
+        for r in range(net.n_regions):
+            self._release_budget[r] = sum(
+                cmd.queue_release[r, self.vehicles[v].trip.dest, self.vehicles[v].group] for v in self._queued[r])
+        end = (k + 1) * self._ts
+        while self.sim_time_s < end - 1e-9:
+            self.ts.simulationStep()
+            self._events()
+        self.state = self._measure(k + 1, tally)
+        rel_err = self._check()
+        return StepRecord(
+            step=k,
+            demand=float(tally["demand"]),
+            admitted=float(tally["admitted"]),
+            exited=float(tally["exited"]),
+            transferred=float(tally["transferred"]),
+            connected=float(tally["connected"]),
+            released=float(tally["released"]),
+            turned_back=float(tally["turned_back"]),
+            held_release=0.0,
+            boundary_limited=0,
+            metered=0.0,
+            **state_fields(net, self.state),
+            conservation_rel_error=rel_err,
+            exits_by_destination=self._exits.copy(),
+        )
+
+    def _admit(self, cmd: PlantCommand, k: int) -> None:
+        now = self.sim_time_s
+        for o, per_d in enumerate(self._buffers):
+            for d, per_g in enumerate(per_d):
+                for g, buf in enumerate(per_g):
+                    if not buf:
+                        self._carry[o, d, g] = 0.0
+                        continue
+                    want = cmd.admission[o, d, g] * len(buf) + self._carry[o, d, g]
+                    n = min(len(buf), int(math.floor(want + 1e-9)))
+                    self._carry[o, d, g] = min(max(want - n, 0.0), 1.0)
+                    for _ in range(n):
+                        self._insert(buf.popleft(), now)
+
+    def _insert(self, tr: Trip, now: float) -> None:
+        ts = self.ts
+        route = ts.simulation.findRoute(tr.from_edge, tr.to_edge)
+        rid = f"r_{tr.vid}"
+        ts.route.add(rid, list(route.edges))
+        ts.vehicle.add(tr.vid, rid, typeID=EV_TYPE if tr.group else CAR_TYPE, depart=f"{max(tr.depart_s, now):.2f}",
+                       departLane="best", departSpeed="max")
+        v = self.vehicles[tr.vid]
+        v.status = PENDING
+        self._live.add(tr.vid)
+
+    # -- what happened during a simulation second ----------------------------
+
+    def _events(self) -> None:
+        ts, tally = self.ts, self._tally
+        for vid in ts.simulation.getDepartedIDList():
+            v = self.vehicles[vid]
+            v.status, v.edge = NETWORK, v.trip.from_edge
+            v.region = self.scn.edge_region[v.edge]
+            v.decide = True
+            tally["admitted"] += 1
+            ts.vehicle.subscribe(vid, (_ROAD,))
+        for vid in ts.simulation.getArrivedIDList():
+            v = self.vehicles[vid]
+            if v.group:
+                self.counts["ev_exited_uncharged"] += 1
+            if v.target == "charge" and v.station >= 0:  # arrived without reaching its charger
+                self._chargers_held[v.station] -= 1
+            elif v.target == "queue" and v.station >= 0:
+                self._queue_held[v.station] -= 1
+            v.status = EXITED
+            self._live.discard(vid)
+            tally["exited"] += 1
+            self._exits[v.trip.dest] += 1
+        for vid in ts.simulation.getParkingStartingVehiclesIDList():
+            self._parked(self.vehicles[vid])
+        for vid in ts.simulation.getParkingEndingVehiclesIDList():
+            v = self.vehicles[vid]
+            if v.status == CHARGING:
+                self._on_chargers[v.station].discard(vid)
+                v.status, v.group, v.target, v.decide = NETWORK, 0, "", True
+                tally["released"] += 1
+        self._release_queues()
+        roads = ts.vehicle.getAllSubscriptionResults()
+        for vid, res in roads.items():
+            v = self.vehicles[vid]
+            if v.status != NETWORK:
+                continue
+            road = res.get(_ROAD, "")
+            if not road or road[0] == ":":
+                continue
+            if road != v.edge:
+                v.edge = road
+                r = self.scn.edge_region[road]
+                if r != v.region:
+                    v.region, v.decide = r, True
+                    tally["transferred"] += 1
+            if v.decide and road != v.wait_edge:
+                self._decide(vid, v)
+
+    def _parked(self, v: _Veh) -> None:
+        r = v.station
+        if v.target == "charge":
+            self._chargers_held[r] -= 1
+            self._on_chargers[r].add(v.trip.vid)
+            v.status = CHARGING
+            v.release_s = self.sim_time_s + self.net.charging_steps[v.group] * self._ts
+            self._tally["connected"] += 1
+            self.state.connected += 1
+        elif v.target == "queue":
+            self._queue_held[r] -= 1
+            self._queued[r].append(v.trip.vid)
+            v.status, v.queued_s = QUEUE, self.sim_time_s
+
+    def _release_queues(self) -> None:
+        for r, q in enumerate(self._queued):
+            while q and self._free_chargers(r) > 0 and self._release_budget[r] >= 1.0 - 1e-9:
+                vid = q.popleft()
+                v = self.vehicles[vid]
+                self._release_budget[r] -= 1.0
+                self.ts.vehicle.setParkingAreaStop(vid, self.scn.charger_id(r),
+                                                   duration=self.net.charging_steps[v.group] * self._ts)
+                self.ts.vehicle.resume(vid)
+                v.status, v.target = NETWORK, "charge"
+                self._chargers_held[r] += 1
+
+    def _free_chargers(self, r: int) -> int:
+        return int(round(self.net.chargers[r])) - len(self._on_chargers[r]) - int(self._chargers_held[r])
+
+    # -- where a vehicle goes when it enters a region -------------------------
+
+    def _decide(self, vid: str, v: _Veh) -> None:
+        net, cmd, r, d, g = self.net, self._cmd, v.region, v.trip.dest, v.group
+        edges = self._edges_from[r]
+        w_edge = cmd.route[edges, d, g]
+        w_charge = cmd.charge[r, d, g] if g else 0.0
+        w_exit = cmd.exit[d] if (g == 0 and r == net.destinations[d]) else 0.0
+        if w_edge.sum() + w_charge + w_exit <= 1e-12:  # a fully metered layer: its default shares
+            dflt = self._default
+            w_edge = dflt.route[edges, d, g]
+            w_charge = dflt.charge[r, d, g] if g else 0.0
+            w_exit = dflt.exit[d] if (g == 0 and r == net.destinations[d]) else 0.0
+        weights = np.concatenate([w_edge, [w_charge, w_exit]])
+        choice = self._draw(weights)
+        ok = False
+        if choice == len(edges):
+            ok = self._to_station(vid, v)
+            if not ok:
+                self._tally["turned_back"] += 1
+                weights[len(edges)] = 0.0
+                if weights.sum() <= 1e-12:  # nowhere planned: any neighbour, then try again there
+                    weights[: len(edges)] = 1.0
+                choice = self._draw(weights)
+        if not ok:
+            if choice == len(edges) + 1:
+                ok = self._route(vid, v, [v.trip.to_edge], "exit")
+            else:
+                j = int(net.edges[edges[choice], 1])
+                ok = self._route(vid, v, self.scn.boundary_edges[(r, j)], "edge")
+        if ok:
+            v.decide, v.wait_edge = False, ""
+        else:  # it cannot turn onto the chosen street from here: try on its next street
+            v.wait_edge = v.edge
+            self.counts["deferred"] += 1
+
+    def _draw(self, weights: np.ndarray) -> int:
+        p = np.maximum(weights, 0.0)
+        return int(self._rng.choice(len(p), p=p / p.sum()))
+
+    def _route(self, vid: str, v: _Veh, via: list[str], target: str) -> bool:
+        """Route `vid` from its street over the quickest of `via`, then on to its destination street."""
+        find = self.ts.simulation.findRoute
+        best = None
+        for b in via:
+            first = find(v.edge, b)
+            if not first.edges:
+                continue
+            rest = find(b, v.trip.to_edge) if b != v.trip.to_edge else first
+            if b != v.trip.to_edge and not rest.edges:
+                continue
+            cost = first.travelTime + (rest.travelTime if b != v.trip.to_edge else 0.0)
+            if best is None or cost < best[0]:
+                edges = list(first.edges) + (list(rest.edges[1:]) if b != v.trip.to_edge else [])
+                best = (cost, edges)
+        if best is None:
+            self.counts["route_errors"] += 1
+            return False
+        try:
+            self.ts.vehicle.setRoute(vid, best[1])
+        except self.ts.TraCIException:
+            self.counts["route_errors"] += 1
+            return False
+        v.target, v.station = target, -1
+        return True
+
+    def _to_station(self, vid: str, v: _Veh) -> bool:
+        """Send an EV to its region's station: a charger held for it, else a queue place; False if neither."""
+        r, d, g = v.region, v.trip.dest, v.group
+        station_edge = self.scn.station_edge[r]
+        if v.edge == station_edge:
+            return False  # it may be past the parking places: it decides again in the next region
+        if self._free_chargers(r) > 0 and self._rng.random() < self._cmd.connect[r, d, g]:
+            target, place, duration = "charge", self.scn.charger_id(r), self.net.charging_steps[g] * self._ts
+        elif len(self._queued[r]) + self._queue_held[r] < int(round(self.net.queue[r])):
+            target, place, duration = "queue", self.scn.queue_id(r), QUEUE_PARK_S
+        else:
+            return False
+        if not self._route(vid, v, [station_edge], target):
+            return False
+        try:
+            self.ts.vehicle.setParkingAreaStop(vid, place, duration=duration)
+        except self.ts.TraCIException:
+            self.counts["route_errors"] += 1
+            return False
+        v.target, v.station = target, r
+        if target == "charge":
+            self._chargers_held[r] += 1
+        else:
+            self._queue_held[r] += 1
+        return True
+
+    # -- the measured state ---------------------------------------------------
+
+    def _measure(self, step: int, tally: dict) -> PlantState:
+        net, old = self.net, self.state
+        new = empty_state(net)
+        new.step = step
+        S = new.release.shape[-1]
+        for o, per_d in enumerate(self._buffers):
+            for d, per_g in enumerate(per_d):
+                for g, buf in enumerate(per_g):
+                    new.buffer[o, d, g] = len(buf)
+        for vid in self._live:
+            v = self.vehicles[vid]
+            tr = v.trip
+            if v.status == PENDING:
+                new.buffer[tr.origin, tr.dest, tr.group] += 1
+            elif v.status == NETWORK:
+                new.n[v.region, tr.dest, v.group] += 1
+            elif v.status == QUEUE:
+                new.queue[v.station, tr.dest, v.group] += 1
+            elif v.status == CHARGING:
+                slot = int(math.floor(v.release_s / self._ts + 1e-9)) - step
+                new.release[v.station, tr.dest, v.group, min(max(slot, 0), S - 1)] += 1
+        new.requested = old.requested + tally["demand"]
+        new.exited = old.exited + tally["exited"]
+        new.ev_requested = old.ev_requested + sum(1 for tr in self._by_step.get(step - 1, ()) if tr.group)
+        new.connected = old.connected
+        return new
+
+    def _check(self) -> float:
+        """Every vehicle counted once: requested = buffers + network + queues + chargers + exited."""
+        st = self.state
+        present = st.vehicles_present() + st.exited
+        if abs(present - st.requested) > 0.5:
+            raise InvariantViolation(f"step {st.step - 1}: vehicles not conserved: requested {st.requested:g}, "
+                                     f"present + exited {present:g}")
+        bridge = sum(1 for vid in self._live if self.vehicles[vid].status != PENDING)
+        if len(self.ts.vehicle.getIDList()) != bridge:
+            raise InvariantViolation(f"step {st.step - 1}: SUMO has {len(self.ts.vehicle.getIDList())} vehicles, "
+                                     f"the bridge counts {bridge} in the network, queues and chargers")
+        return abs(present - st.requested) / max(1.0, st.requested)
