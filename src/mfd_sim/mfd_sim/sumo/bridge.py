@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -65,8 +65,15 @@ class _Veh:
     wait_edge: str = ""  # decision deferred until it leaves this street
     target: str = ""  # "exit", "edge", "charge", "queue"
     station: int = -1
+    goal: int = -1  # the region a vehicle routed to a neighbour is sent to
     release_s: float = 0.0
     queued_s: float = 0.0
+    regions: list = field(default_factory=list)  # regions passed, in order (for tests and figures)
+    charged_at: int = -1  # region of the station it charged at
+    charge_start_s: float = -1.0
+    charge_end_s: float = -1.0
+    admitted_s: float = -1.0
+    exited_s: float = -1.0
 
 
 class SumoPlant:
@@ -104,6 +111,7 @@ class SumoPlant:
         self._on_chargers: list[set] = [set() for _ in range(R)]
         self._queued: list[deque] = [deque() for _ in range(R)]
         self._release_budget = np.zeros(R)
+        self._leaving: set[str] = set()  # EVs whose charge is over, still in their parking place
         self._live: set[str] = set()  # pending, network, queue, charging
         self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
@@ -157,6 +165,9 @@ class SumoPlant:
                 cmd.queue_release[r, self.vehicles[v].trip.dest, self.vehicles[v].group] for v in self._queued[r])
         end = (k + 1) * self._ts
         while self.sim_time_s < end - 1e-9:
+            # before the second, so that a release takes effect in it and the step ends with
+            # SUMO and the book agreeing on who is parked
+            self._release_queues()
             self.ts.simulationStep()
             self._events()
         self.state = self._measure(k + 1, tally)
@@ -211,7 +222,8 @@ class SumoPlant:
             v = self.vehicles[vid]
             v.status, v.edge = NETWORK, v.trip.from_edge
             v.region = self.scn.edge_region[v.edge]
-            v.decide = True
+            v.regions.append(v.region)
+            v.decide, v.admitted_s = True, self.sim_time_s
             tally["admitted"] += 1
             ts.vehicle.subscribe(vid, (_ROAD,))
         for vid in ts.simulation.getArrivedIDList():
@@ -222,19 +234,24 @@ class SumoPlant:
                 self._chargers_held[v.station] -= 1
             elif v.target == "queue" and v.station >= 0:
                 self._queue_held[v.station] -= 1
-            v.status = EXITED
+            v.status, v.exited_s = EXITED, self.sim_time_s
             self._live.discard(vid)
             tally["exited"] += 1
             self._exits[v.trip.dest] += 1
         for vid in ts.simulation.getParkingStartingVehiclesIDList():
             self._parked(self.vehicles[vid])
         for vid in ts.simulation.getParkingEndingVehiclesIDList():
+            if self.vehicles[vid].status == CHARGING:
+                self._leaving.add(vid)
+        # SUMO reports the end of parking when the stop is over, but the EV keeps its place
+        # until it finds a gap to leave by: it is on the charger until then
+        for vid in [vid for vid in self._leaving if not ts.vehicle.isStoppedParking(vid)]:
+            self._leaving.discard(vid)
             v = self.vehicles[vid]
-            if v.status == CHARGING:
-                self._on_chargers[v.station].discard(vid)
-                v.status, v.group, v.target, v.decide = NETWORK, 0, "", True
-                tally["released"] += 1
-        self._release_queues()
+            self._on_chargers[v.station].discard(vid)
+            v.status, v.group, v.target, v.decide = NETWORK, 0, "", True
+            v.charge_end_s = self.sim_time_s
+            tally["released"] += 1
         roads = ts.vehicle.getAllSubscriptionResults()
         for vid, res in roads.items():
             v = self.vehicles[vid]
@@ -247,8 +264,14 @@ class SumoPlant:
                 v.edge = road
                 r = self.scn.edge_region[road]
                 if r != v.region:
-                    v.region, v.decide = r, True
+                    v.region = r
+                    v.regions.append(r)
                     tally["transferred"] += 1
+                    # a vehicle keeps its way until it reaches the region it was sent to: the
+                    # street path to a boundary or a station may cross a corner of another one,
+                    # and deciding again there would send it back and forth
+                    if v.target == "" or (v.target == "edge" and r == v.goal):
+                        v.decide = True
             if v.decide and road != v.wait_edge:
                 self._decide(vid, v)
 
@@ -257,7 +280,7 @@ class SumoPlant:
         if v.target == "charge":
             self._chargers_held[r] -= 1
             self._on_chargers[r].add(v.trip.vid)
-            v.status = CHARGING
+            v.status, v.charged_at, v.charge_start_s = CHARGING, r, self.sim_time_s
             v.release_s = self.sim_time_s + self.net.charging_steps[v.group] * self._ts
             self._tally["connected"] += 1
             self.state.connected += 1
@@ -311,10 +334,11 @@ class SumoPlant:
             else:
                 j = int(net.edges[edges[choice], 1])
                 ok = self._route(vid, v, self.scn.boundary_edges[(r, j)], "edge")
+                v.goal = j
         if ok:
             v.decide, v.wait_edge = False, ""
         else:  # it cannot turn onto the chosen street from here: try on its next street
-            v.wait_edge = v.edge
+            v.wait_edge, v.target = v.edge, ""
             self.counts["deferred"] += 1
 
     def _draw(self, weights: np.ndarray) -> int:
@@ -351,8 +375,6 @@ class SumoPlant:
         """Send an EV to its region's station: a charger held for it, else a queue place; False if neither."""
         r, d, g = v.region, v.trip.dest, v.group
         station_edge = self.scn.station_edge[r]
-        if v.edge == station_edge:
-            return False  # it may be past the parking places: it decides again in the next region
         if self._free_chargers(r) > 0 and self._rng.random() < self._cmd.connect[r, d, g]:
             target, place, duration = "charge", self.scn.charger_id(r), self.net.charging_steps[g] * self._ts
         elif len(self._queued[r]) + self._queue_held[r] < int(round(self.net.queue[r])):
@@ -363,8 +385,8 @@ class SumoPlant:
             return False
         try:
             self.ts.vehicle.setParkingAreaStop(vid, place, duration=duration)
-        except self.ts.TraCIException:
-            self.counts["route_errors"] += 1
+        except self.ts.TraCIException:  # too close to stop: it is turned back
+            v.target = ""
             return False
         v.target, v.station = target, r
         if target == "charge":

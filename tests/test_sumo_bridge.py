@@ -1,0 +1,175 @@
+"""SumoPlant: the state measured from SUMO's vehicles and the command applied to them (2 x 2 regions)."""
+
+import numpy as np
+import pytest
+
+libsumo = pytest.importorskip("libsumo")
+
+from mfd_msgs_py import decode_forecast, decode_state  # noqa: E402
+from mfd_sim.command import default_command  # noqa: E402
+from mfd_sim.messages import dims_of, forecast_text, state_text  # noqa: E402
+from mfd_sim.model import demand_series  # noqa: E402
+from mfd_sim.runner import Decision, run  # noqa: E402
+from mfd_sim.sumo.bridge import CHARGING, EXITED, NETWORK, SumoPlant  # noqa: E402
+from mfd_sim.sumo.scenario import GridLayout, build_scenario  # noqa: E402
+from sumo_cases import small_net  # noqa: E402
+
+LAYOUT = GridLayout(block=2, spacing_m=150.0)
+
+
+def scenario(tmp_path, **kw):
+    return build_scenario(small_net(**kw), "short", tmp_path, LAYOUT, seed=5)
+
+
+def edge_index(net, a, b):
+    return int(np.nonzero((net.edges[:, 0] == a) & (net.edges[:, 1] == b))[0][0])
+
+
+def sumo_view(scn):
+    """Vehicles per region on SUMO's streets, at its chargers and in its queues, read from SUMO itself."""
+    R = scn.net.n_regions
+    driving, on_streets = 0, {}
+    for vid in libsumo.vehicle.getIDList():
+        if libsumo.vehicle.isStoppedParking(vid):
+            continue
+        driving += 1
+        road = libsumo.vehicle.getRoadID(vid)
+        # on a junction a vehicle belongs to the street it came from: compared on streets only
+        if road and not road.startswith(":"):
+            on_streets[vid] = scn.edge_region[road]
+    charging = np.array([libsumo.parkingarea.getVehicleCount(scn.charger_id(r)) for r in range(R)], dtype=float)
+    queued = np.array([libsumo.parkingarea.getVehicleCount(scn.queue_id(r)) for r in range(R)], dtype=float)
+    return driving, on_streets, charging, queued
+
+
+def test_every_vehicle_counted_once_and_where_sumo_has_it(tmp_path):
+    scn = scenario(tmp_path)
+    checked = []
+    with SumoPlant(scn) as plant:
+
+        def check(rec, _):
+            st = plant.state
+            total = st.buffer.sum() + st.n.sum() + st.queue.sum() + st.release.sum() + st.exited
+            assert total == st.requested == sum(1 for tr in scn.trips if tr.step < st.step)
+            driving, on_streets, charging, queued = sumo_view(scn)
+            assert driving == st.n.sum()
+            for vid, r in on_streets.items():
+                assert plant.vehicles[vid].region == r
+            assert np.array_equal(charging, st.release.sum(axis=(1, 2, 3)))
+            assert np.array_equal(queued, st.queue.sum(axis=(1, 2)))
+            checked.append(rec.step)
+
+        trace = run(plant, None, on_step=check)
+    assert len(checked) == len(trace.records) > 8
+    assert trace.final_state.exited == len(scn.trips)
+    # the default command: every EV charges once, at its origin's station, for its group's time
+    for tr in scn.trips:
+        v = plant.vehicles[tr.vid]
+        assert v.status == EXITED and v.regions[0] == scn.net.origins[tr.origin]
+        if tr.group:
+            assert v.charged_at == scn.net.origins[tr.origin]
+            assert v.charge_end_s - v.charge_start_s >= scn.net.charging_steps[tr.group] * 60.0 - 1  # events: 1 s
+    assert trace.metrics.conservation_max_rel_error == 0.0
+
+
+def test_admission_zero_holds_every_vehicle_at_its_origin(tmp_path):
+    scn = scenario(tmp_path)
+    net = scn.net
+    hold = default_command(net)
+    hold.admission[:] = 0.0
+    with SumoPlant(scn) as plant:
+        for _ in range(4):
+            rec = plant.step(hold)
+            assert rec.admitted == 0 and len(libsumo.vehicle.getIDList()) == 0
+            assert plant.state.buffer.sum() == plant.state.requested > 0
+        waiting = plant.state.buffer.sum()
+        half = default_command(net)
+        half.admission[:] = 0.5
+        plant.step(half)
+        # half of each layer's waiting vehicles (fractions carried), plus what this step requested
+        assert plant.state.buffer.sum() > 0.3 * waiting
+        for _ in range(3):
+            plant.step(None)
+        assert plant.state.buffer.sum() == 0
+        assert plant.state.n.sum() + plant.state.exited + plant.state.release.sum() > 0
+
+
+def test_route_guidance_sends_vehicles_the_way_commanded(tmp_path):
+    scn = scenario(tmp_path, shares=(1.0, 0.0, 0.0))  # no EVs: only routes matter
+    net = scn.net
+    # origin 1 -> destination 3 is one hop (1 -> 3); command the long way round: 1 -> 2 -> 4 -> 3
+    d = 1  # destination region 3 (index 2)
+    cmd = default_command(net)
+    cmd.route[:, d, 0] = 0.0
+    for a, b in [(0, 1), (1, 3), (3, 2)]:
+        cmd.route[edge_index(net, a, b), d, 0] = 1.0
+    with SumoPlant(scn) as plant:
+        run(plant, lambda st: Decision(cmd))
+    paths = [plant.vehicles[tr.vid].regions for tr in scn.trips if tr.origin == 0 and tr.dest == d]
+    assert len(paths) > 5 and all(p == [0, 1, 3, 2] for p in paths)
+    # the uncommanded layers keep their shortest paths: origin 4 -> destination 2 is 4 -> 2
+    other = [plant.vehicles[tr.vid].regions for tr in scn.trips if tr.origin == 1 and tr.dest == 0]
+    assert other and all(p == [3, 1] for p in other)
+
+
+def test_evs_charge_at_the_station_the_command_names(tmp_path):
+    scn = scenario(tmp_path, shares=(0.0, 0.5, 0.5))  # only EVs
+    net = scn.net
+    cmd = default_command(net)
+    cmd.charge[:, :, 1:] = 0.0
+    cmd.charge[1, :, 1:] = 1.0  # only region 2's station
+    for o in net.origins:  # both origins neighbour region 2 (index 1)
+        cmd.route[edge_index(net, o, 1), :, 1:] = 1.0
+    with SumoPlant(scn) as plant:
+        trace = run(plant, lambda st: Decision(cmd))
+    assert trace.final_state.exited == len(scn.trips)
+    for tr in scn.trips:
+        v = plant.vehicles[tr.vid]
+        assert v.charged_at == 1, (tr.vid, v.regions)
+        assert v.charge_end_s - v.charge_start_s >= net.charging_steps[tr.group] * 60.0 - 1
+    assert sum(r.connected for r in trace.records) == len(scn.trips)
+
+
+def test_a_full_station_queues_evs_up_to_its_places(tmp_path):
+    scn = scenario(tmp_path, chargers=2, queue=3, shares=(0.0, 0.5, 0.5))
+    most_charging, most_queued = 0.0, 0.0
+    with SumoPlant(scn) as plant:
+
+        def check(rec, _):
+            nonlocal most_charging, most_queued
+            most_charging = max(most_charging, rec.charging.max())
+            most_queued = max(most_queued, rec.queue.max())
+            _, _, charging, queued = sumo_view(scn)
+            assert (charging <= 2).all() and (queued <= 3).all()
+
+        trace = run(plant, None, max_steps=25, on_step=check)
+    assert most_charging == 2 and most_queued == 3
+    assert sum(r.turned_back for r in trace.records) > 0  # a full queue turns EVs back into the network
+    st = trace.final_state
+    assert st.buffer.sum() + st.n.sum() + st.queue.sum() + st.release.sum() + st.exited == st.requested
+
+
+def test_the_bridge_state_and_forecast_validate_against_the_schemas(tmp_path):
+    scn = scenario(tmp_path)
+    net = scn.net
+    dims = dims_of(net)
+    with SumoPlant(scn) as plant:
+        for _ in range(5):
+            plant.step(None)
+        msg = decode_state(state_text(net, plant.state, dims), dims)
+        assert msg.step == 5 and msg.sim_time_s == 300.0
+        assert np.array_equal(np.array(msg.n), plant.state.n)
+        assert np.array_equal(np.array(msg.release), plant.state.release)
+        fc = decode_forecast(forecast_text(5, demand_series(net, scn.scenario, 5, 10), dims), dims)
+        assert fc.start_step == 5
+    states = [v.status for v in plant.vehicles.values()]
+    assert NETWORK in states or CHARGING in states or EXITED in states
+
+
+def test_one_simulation_at_a_time(tmp_path):
+    scn = scenario(tmp_path)
+    with SumoPlant(scn):
+        with pytest.raises(RuntimeError, match="one simulation per process"):
+            SumoPlant(scn)
+    with SumoPlant(scn) as plant:  # closed: a new one starts
+        plant.step(None)
