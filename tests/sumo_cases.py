@@ -12,6 +12,10 @@ SHORT = {"ramp_up_end_min": 2, "plateau_end_min": 6, "end_min": 8, "mean_veh_per
 
 
 def small_net(chargers: float = 50, queue: float = 10, shares=(0.6, 0.2, 0.2), **scenario):
+    return network_from_dict(small_net_dict(chargers, queue, shares, **scenario))
+
+
+def small_net_dict(chargers: float = 50, queue: float = 10, shares=(0.6, 0.2, 0.2), **scenario) -> dict:
     d = grid_network_dict(2, 2, origins=[1, 4], destinations=[2, 3])
     d["region_defaults"] = {**d["region_defaults"], "chargers": chargers, "queue": queue}
     d["groups"] = [
@@ -22,4 +26,4 @@ def small_net(chargers: float = 50, queue: float = 10, shares=(0.6, 0.2, 0.2), *
     d["scenarios"] = {"short": {**SHORT, **scenario}}
     d["default_scenario"] = "short"
     d["max_run_min"] = 60
-    return network_from_dict(d)
+    return d

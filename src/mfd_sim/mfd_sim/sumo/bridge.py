@@ -50,6 +50,7 @@ from .scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
 BUFFER, PENDING, NETWORK, QUEUE, CHARGING, EXITED = "buffer", "pending", "network", "queue", "charging", "exited"
 QUEUE_PARK_S = 1e7  # a queued EV stays parked until the bridge releases it
 _ROAD = 0x50  # traci.constants.VAR_ROAD_ID
+_DISTANCE = 0x84  # traci.constants.VAR_DISTANCE (odometer, m)
 
 _open = [False]  # libsumo runs one simulation per process
 
@@ -73,6 +74,8 @@ class _Veh:
     charge_start_s: float = -1.0
     charge_end_s: float = -1.0
     admitted_s: float = -1.0
+    odo: float = 0.0  # odometer (m) when it entered its region
+    last_odo: float = 0.0
     exited_s: float = -1.0
 
 
@@ -113,6 +116,14 @@ class SumoPlant:
         self._release_budget = np.zeros(R)
         self._leaving: set[str] = set()  # EVs whose charge is over, still in their parking place
         self._live: set[str] = set()  # pending, network, queue, charging
+        self._edge_of = {(int(a), int(b)): e for e, (a, b) in enumerate(net.edges)}
+        # per step, for the calibration: vehicles leaving each region (over a boundary, to a
+        # station, at their destination), crossing each directed region edge, and the street
+        # distance driven inside each region by vehicles that have left it
+        self.outflow: list[np.ndarray] = []
+        self.transfers: list[np.ndarray] = []
+        self.region_km = np.zeros(R)
+        self.region_visits = np.zeros(R)
         self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
                "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
@@ -154,6 +165,8 @@ class SumoPlant:
         tally = dict(demand=0, admitted=0, exited=0, transferred=0, connected=0, released=0, turned_back=0)
         self._tally = tally
         self._exits = np.zeros(len(net.destinations))
+        self._out = np.zeros(net.n_regions)
+        self._cross = np.zeros(len(net.edges))
 
         for tr in self._by_step.get(k, ()):
             self.vehicles[tr.vid] = _Veh(tr, tr.group)
@@ -170,6 +183,8 @@ class SumoPlant:
             self._release_queues()
             self.ts.simulationStep()
             self._events()
+        self.outflow.append(self._out)
+        self.transfers.append(self._cross)
         self.state = self._measure(k + 1, tally)
         rel_err = self._check()
         return StepRecord(
@@ -225,7 +240,7 @@ class SumoPlant:
             v.regions.append(v.region)
             v.decide, v.admitted_s = True, self.sim_time_s
             tally["admitted"] += 1
-            ts.vehicle.subscribe(vid, (_ROAD,))
+            ts.vehicle.subscribe(vid, (_ROAD, _DISTANCE))
         for vid in ts.simulation.getArrivedIDList():
             v = self.vehicles[vid]
             if v.group:
@@ -234,6 +249,7 @@ class SumoPlant:
                 self._chargers_held[v.station] -= 1
             elif v.target == "queue" and v.station >= 0:
                 self._queue_held[v.station] -= 1
+            self._left(vid, v, arrived=True)
             v.status, v.exited_s = EXITED, self.sim_time_s
             self._live.discard(vid)
             tally["exited"] += 1
@@ -258,12 +274,15 @@ class SumoPlant:
             if v.status != NETWORK:
                 continue
             road = res.get(_ROAD, "")
+            v.last_odo = res.get(_DISTANCE, v.last_odo)
             if not road or road[0] == ":":
                 continue
             if road != v.edge:
                 v.edge = road
                 r = self.scn.edge_region[road]
                 if r != v.region:
+                    self._left(vid, v)
+                    self._cross[self._edge_of[(v.region, r)]] += 1
                     v.region = r
                     v.regions.append(r)
                     tally["transferred"] += 1
@@ -275,8 +294,19 @@ class SumoPlant:
             if v.decide and road != v.wait_edge:
                 self._decide(vid, v)
 
+    def _left(self, vid: str, v: _Veh, arrived: bool = False) -> None:
+        """`v` leaves its region (over a boundary, into a station, at its destination): count it and its distance."""
+        # an arrived vehicle is gone from SUMO: its odometer as of the second before
+        odo = v.last_odo if arrived else self.ts.vehicle.getDistance(vid)
+        self._out[v.region] += 1
+        self.region_km[v.region] += (odo - v.odo) / 1000.0
+        self.region_visits[v.region] += 1
+        v.odo = odo
+
     def _parked(self, v: _Veh) -> None:
         r = v.station
+        if v.status == NETWORK and not v.queued_s:  # from the queue it moves along the station's street
+            self._left(v.trip.vid, v)
         if v.target == "charge":
             self._chargers_held[r] -= 1
             self._on_chargers[r].add(v.trip.vid)
