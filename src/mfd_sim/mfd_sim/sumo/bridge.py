@@ -116,6 +116,8 @@ class SumoPlant:
         self._release_budget = np.zeros(R)
         self._leaving: set[str] = set()  # EVs whose charge is over, still in their parking place
         self._live: set[str] = set()  # pending, network, queue, charging
+        self._paths: dict = {}
+        self._teleporting: set[str] = set()  # driving, but off SUMO's streets while SUMO moves them out of a jam
         self._edge_of = {(int(a), int(b)): e for e, (a, b) in enumerate(net.edges)}
         # per step, for the calibration: vehicles leaving each region (over a boundary, to a
         # station, at their destination), crossing each directed region edge, and the street
@@ -124,7 +126,8 @@ class SumoPlant:
         self.transfers: list[np.ndarray] = []
         self.region_km = np.zeros(R)
         self.region_visits = np.zeros(R)
-        self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0}
+        self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0, "stops_skipped_by_teleport": 0,
+                       "teleports": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
                "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
                "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
@@ -220,7 +223,7 @@ class SumoPlant:
 
     def _insert(self, tr: Trip, now: float) -> None:
         ts = self.ts
-        route = ts.simulation.findRoute(tr.from_edge, tr.to_edge)
+        route = self._path(tr.from_edge, tr.to_edge)
         rid = f"r_{tr.vid}"
         ts.route.add(rid, list(route.edges))
         ts.vehicle.add(tr.vid, rid, typeID=EV_TYPE if tr.group else CAR_TYPE, depart=f"{max(tr.depart_s, now):.2f}",
@@ -241,7 +244,14 @@ class SumoPlant:
             v.decide, v.admitted_s = True, self.sim_time_s
             tally["admitted"] += 1
             ts.vehicle.subscribe(vid, (_ROAD, _DISTANCE))
+        starting = ts.simulation.getStartingTeleportIDList()
+        self._teleporting.update(starting)
+        self.counts["teleports"] += len(starting)
+        for vid in ts.simulation.getEndingTeleportIDList():
+            self._teleporting.discard(vid)
+            self._after_teleport(vid, self.vehicles[vid])
         for vid in ts.simulation.getArrivedIDList():
+            self._teleporting.discard(vid)
             v = self.vehicles[vid]
             if v.group:
                 self.counts["ev_exited_uncharged"] += 1
@@ -293,6 +303,14 @@ class SumoPlant:
                         v.decide = True
             if v.decide and road != v.wait_edge:
                 self._decide(vid, v)
+
+    def _after_teleport(self, vid: str, v: _Veh) -> None:
+        """A teleport (SUMO's way out of a jam) skips the stops it jumps over: free what was held."""
+        if v.target in ("charge", "queue") and not self.ts.vehicle.getStops(vid):
+            held = self._chargers_held if v.target == "charge" else self._queue_held
+            held[v.station] -= 1
+            v.target, v.station, v.decide, v.wait_edge = "", -1, True, ""
+            self.counts["stops_skipped_by_teleport"] += 1
 
     def _left(self, vid: str, v: _Veh, arrived: bool = False) -> None:
         """`v` leaves its region (over a boundary, into a station, at its destination): count it and its distance."""
@@ -377,7 +395,7 @@ class SumoPlant:
 
     def _route(self, vid: str, v: _Veh, via: list[str], target: str) -> bool:
         """Route `vid` from its street over the quickest of `via`, then on to its destination street."""
-        find = self.ts.simulation.findRoute
+        find = self._path
         best = None
         for b in via:
             first = find(v.edge, b)
@@ -400,6 +418,18 @@ class SumoPlant:
             return False
         v.target, v.station = target, -1
         return True
+
+    def _path(self, a: str, b: str):
+        """SUMO's fastest street path from `a` to `b`, remembered.
+
+        Without SUMO's rerouting device its router weighs streets by their free-flow
+        travel time, so a path never changes during a run: one search per pair of streets.
+        """
+        key = (a, b)
+        got = self._paths.get(key)
+        if got is None:
+            got = self._paths[key] = self.ts.simulation.findRoute(a, b)
+        return got
 
     def _to_station(self, vid: str, v: _Veh) -> bool:
         """Send an EV to its region's station: a charger held for it, else a queue place; False if neither."""
@@ -462,7 +492,8 @@ class SumoPlant:
             raise InvariantViolation(f"step {st.step - 1}: vehicles not conserved: requested {st.requested:g}, "
                                      f"present + exited {present:g}")
         bridge = sum(1 for vid in self._live if self.vehicles[vid].status != PENDING)
-        if len(self.ts.vehicle.getIDList()) != bridge:
-            raise InvariantViolation(f"step {st.step - 1}: SUMO has {len(self.ts.vehicle.getIDList())} vehicles, "
+        in_sumo = len(self.ts.vehicle.getIDList()) + len(self._teleporting)
+        if in_sumo != bridge:
+            raise InvariantViolation(f"step {st.step - 1}: SUMO has {in_sumo} vehicles (teleports included), "
                                      f"the bridge counts {bridge} in the network, queues and chargers")
         return abs(present - st.requested) / max(1.0, st.requested)

@@ -1,0 +1,104 @@
+"""One strategy on SUMO (`SumoPlant`) in closed loop with the coordinator, as a table row and trajectory.
+
+The row has the columns of `mfd-experiment` (`outputs.COLUMNS`) with mode "sumo"; the
+trajectory the same per-step arrays plus one entry per vehicle (request, entry, exit
+times, group), for the travel-time figure.  Strategy "none" runs SUMO under the plant's
+default command, with no coordinator (no control).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
+from mfd_coordinator.experiments.outputs import FAILED_SOURCES, tracking_columns
+from mfd_coordinator.experiments.runs import RunOutput, RunSpec, _solver_settings, _step_arrays, step_limit
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
+from mfd_sim.metrics import trajectory_arrays
+from mfd_sim.runner import everyone_exited, run
+from mfd_sim.sumo.bridge import SumoPlant
+from mfd_sim.sumo.scenario import SumoScenario
+
+NO_CONTROL = "none"
+SUMO_MODE = "sumo"
+
+
+def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput:
+    """`spec.strategy` on a fresh SUMO run of `scn` until every vehicle has exited (or the step limit)."""
+    report = report or (lambda *a, **k: None)
+    net = scn.net
+    limit = step_limit(net, spec)
+    horizon = int(spec.horizon or DEFAULT_HORIZON)
+    coord = None
+    if spec.strategy != NO_CONTROL:
+        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), _solver_settings(spec),
+                            spec.control_period)
+    report("start", total=limit)
+    t0 = time.perf_counter()
+    with SumoPlant(scn, seed=spec.seed) as plant:
+        decide = controller(coord, scn.scenario) if coord is not None else None
+        trace = run(plant, decide, limit, on_step=lambda rec, st: report("step", step=rec.step))
+        vehicles = list(plant.vehicles.values())
+        counts = dict(plant.counts)
+    wall = time.perf_counter() - t0
+    records, state = trace.records, trace.final_state
+    statuses = trace.reports if coord is not None else []
+    steps = len(records)
+    tracking = tracking_errors(net, records, statuses) if coord is not None else np.full(steps, np.nan)
+    cols = _step_arrays(statuses, steps) if coord is not None else _no_solves(steps)
+    times = cols["solve_time_s"][cols["solved"]]
+    demand_over = state.step * net.sampling_time_s / 60.0 >= scn.scenario.end_min
+    row = {
+        "scenario": scn.scenario.name,
+        "strategy": spec.strategy,
+        "mode": SUMO_MODE,
+        "horizon": horizon if coord is not None else 0,
+        "control_period": spec.control_period if coord is not None else 0,
+        "solver": spec.solver if coord is not None else "",
+        **trace.metrics.as_dict(),
+        "all_exited": bool(demand_over and everyone_exited(state.vehicles_present(), state.requested)),
+        "vehicles_remaining": float(state.vehicles_present()),
+        **tracking_columns(tracking),
+        "solves": int(cols["solved"].sum()),
+        "solver_failures": int(sum(1 for s in statuses if s.source in FAILED_SOURCES)),
+        "solve_time_median_s": float(np.median(times)) if times.size else 0.0,
+        "solve_time_p99_s": float(np.percentile(times, 99)) if times.size else 0.0,
+        "solve_time_max_s": float(times.max()) if times.size else 0.0,
+        "solve_time_total_s": float(times.sum()),
+        "build_time_s": float(coord.build_time_s) if coord is not None else 0.0,
+        "wall_time_s": wall,
+        "error": "",
+    }
+    traj = {
+        **trajectory_arrays(net, records),
+        "tracking_error_veh": tracking,
+        **cols,
+        "veh_request_s": np.array([v.trip.depart_s for v in vehicles]),
+        "veh_entered_s": np.array([v.admitted_s for v in vehicles]),
+        "veh_exited_s": np.array([v.exited_s for v in vehicles]),
+        "veh_group": np.array([v.trip.group for v in vehicles], dtype=int),
+        "veh_charge_s": np.array([max(v.charge_end_s - v.charge_start_s, 0.0) for v in vehicles]),
+        "scenario": scn.scenario.name,
+        "strategy": spec.strategy,
+        "mode": SUMO_MODE,
+        "horizon": row["horizon"],
+        "control_period": row["control_period"],
+        "solver": row["solver"],
+        "seed": spec.seed,
+        "sampling_time_s": float(net.sampling_time_s),
+        "demand_end_min": float(scn.scenario.end_min),
+        "region_ids": np.array([str(r) for r in net.region_ids]),
+        "build_time_s": row["build_time_s"],
+        "wall_time_s": wall,
+        "sumo_counts": np.array([f"{k}={v}" for k, v in counts.items()]),
+    }
+    report("done")
+    return RunOutput(spec, row, traj, extra={"counts": counts})
+
+
+def _no_solves(steps: int) -> dict:
+    return {"solved": np.zeros(steps, dtype=bool), "solve_time_s": np.zeros(steps),
+            "source": np.full(steps, "default"), "solver_status": np.full(steps, ""),
+            "solve_method": np.full(steps, "")}
