@@ -71,3 +71,19 @@ def test_calibration_of_the_small_case_writes_a_loadable_network_and_a_figure(tm
     assert np.allclose(loaded.q_c, [round(f.q_c, 1) for f in cal.fits])
     assert calibration_figure(tmp_path / "mfd.png", cal).stat().st_size > 10_000
 
+
+
+def test_calibration_spreads_routes_over_every_shortest_path():
+    from mfd_sim.command import validate_command
+    from mfd_sim.sumo.calibration import spread_command
+
+    net = load_network()
+    cmd = spread_command(net)
+    validate_command(net, cmd)
+    k, r = list(net.destinations).index(net.index_of(9)), net.index_of(16)
+    shares = {net.region_ids[b]: cmd.route[e, k, 0] for e, (a, b) in enumerate(net.edges) if a == r}
+    assert shares == {12: 0.5, 15: 0.5}  # 16 -> 9 is 4 hops either way round
+    k2 = list(net.destinations).index(net.index_of(14))
+    assert {net.region_ids[b]: cmd.route[e, k2, 0] for e, (a, b) in enumerate(net.edges) if a == r} == {
+        12: 0.0, 15: 1.0}
+    assert (cmd.route[:, :, 1:] == 0).all() and (cmd.charge[:, :, 1:] == 1).all()  # EVs: as the default

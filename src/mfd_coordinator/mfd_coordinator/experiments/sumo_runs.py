@@ -17,6 +17,7 @@ from mfd_coordinator.experiments.outputs import FAILED_SOURCES, tracking_columns
 from mfd_coordinator.experiments.runs import RunOutput, RunSpec, _solver_settings, _step_arrays, step_limit
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_sim.metrics import trajectory_arrays
+from mfd_sim.plant import Plant
 from mfd_sim.runner import everyone_exited, run
 from mfd_sim.sumo.bridge import SumoPlant
 from mfd_sim.sumo.scenario import SumoScenario
@@ -43,18 +44,47 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
         vehicles = list(plant.vehicles.values())
         counts = dict(plant.counts)
     wall = time.perf_counter() - t0
+    per_vehicle = {
+        "veh_request_s": np.array([v.trip.depart_s for v in vehicles]),
+        "veh_entered_s": np.array([v.admitted_s for v in vehicles]),
+        "veh_exited_s": np.array([v.exited_s for v in vehicles]),
+        "veh_group": np.array([v.trip.group for v in vehicles], dtype=int),
+        "veh_charge_s": np.array([max(v.charge_end_s - v.charge_start_s, 0.0) for v in vehicles]),
+        "sumo_counts": np.array([f"{k}={v}" for k, v in counts.items()]),
+    }
+    row, traj = row_and_trajectory(net, scn.scenario, spec, SUMO_MODE, trace, coord, wall, per_vehicle)
+    report("done")
+    return RunOutput(spec, row, traj, extra={"counts": counts})
+
+
+def execute_mfd_run(net, spec: RunSpec) -> RunOutput:
+    """The same strategy on the MFD plant (mode "mpc"; "none": the plant's default command)."""
+    scenario = net.scenario(spec.scenario)
+    horizon = int(spec.horizon or DEFAULT_HORIZON)
+    coord = None
+    if spec.strategy != NO_CONTROL:
+        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), _solver_settings(spec),
+                            spec.control_period)
+    t0 = time.perf_counter()
+    trace = run(Plant(net, scenario), controller(coord, scenario) if coord is not None else None, step_limit(net, spec))
+    row, traj = row_and_trajectory(net, scenario, spec, "mpc", trace, coord, time.perf_counter() - t0, {})
+    return RunOutput(spec, row, traj)
+
+
+def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wall: float, extra: dict):
+    """A table row with `outputs.COLUMNS` and the trajectory arrays of one run."""
     records, state = trace.records, trace.final_state
     statuses = trace.reports if coord is not None else []
     steps = len(records)
     tracking = tracking_errors(net, records, statuses) if coord is not None else np.full(steps, np.nan)
     cols = _step_arrays(statuses, steps) if coord is not None else _no_solves(steps)
     times = cols["solve_time_s"][cols["solved"]]
-    demand_over = state.step * net.sampling_time_s / 60.0 >= scn.scenario.end_min
+    demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min
     row = {
-        "scenario": scn.scenario.name,
+        "scenario": scenario.name,
         "strategy": spec.strategy,
-        "mode": SUMO_MODE,
-        "horizon": horizon if coord is not None else 0,
+        "mode": mode,
+        "horizon": int(spec.horizon or DEFAULT_HORIZON) if coord is not None else 0,
         "control_period": spec.control_period if coord is not None else 0,
         "solver": spec.solver if coord is not None else "",
         **trace.metrics.as_dict(),
@@ -75,27 +105,21 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
         **trajectory_arrays(net, records),
         "tracking_error_veh": tracking,
         **cols,
-        "veh_request_s": np.array([v.trip.depart_s for v in vehicles]),
-        "veh_entered_s": np.array([v.admitted_s for v in vehicles]),
-        "veh_exited_s": np.array([v.exited_s for v in vehicles]),
-        "veh_group": np.array([v.trip.group for v in vehicles], dtype=int),
-        "veh_charge_s": np.array([max(v.charge_end_s - v.charge_start_s, 0.0) for v in vehicles]),
-        "scenario": scn.scenario.name,
+        **extra,
+        "scenario": scenario.name,
         "strategy": spec.strategy,
-        "mode": SUMO_MODE,
+        "mode": mode,
         "horizon": row["horizon"],
         "control_period": row["control_period"],
         "solver": row["solver"],
         "seed": spec.seed,
         "sampling_time_s": float(net.sampling_time_s),
-        "demand_end_min": float(scn.scenario.end_min),
+        "demand_end_min": float(scenario.end_min),
         "region_ids": np.array([str(r) for r in net.region_ids]),
         "build_time_s": row["build_time_s"],
         "wall_time_s": wall,
-        "sumo_counts": np.array([f"{k}={v}" for k, v in counts.items()]),
     }
-    report("done")
-    return RunOutput(spec, row, traj, extra={"counts": counts})
+    return row, traj
 
 
 def _no_solves(steps: int) -> dict:

@@ -1,7 +1,8 @@
 """A triangular MFD per region fitted from uncontrolled SUMO runs, written as a network file.
 
 For each demand level (a multiple of the scenario's demand) one uncontrolled run (the
-plant's default command) records, every step and for every region: its accumulation
+plant's default command, with route shares spread over all shortest paths:
+`spread_command`) records, every step and for every region: its accumulation
 `n_r` (vehicles driving in it), its trip-completion flow (vehicles leaving it: over a
 boundary, into a station, at their destination) and the vehicles crossing each boundary.
 
@@ -33,13 +34,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..command import PlantCommand, default_command
+from ..model import hop_distances
 from ..network import ConfigError, Network, network_from_dict
-from ..runner import run
+from ..runner import Decision, run
 from .bridge import SumoPlant
 from .scenario import GridLayout, build_scenario
 
 MIN_CONGESTED = 3
 MIN_CROSSINGS = 20
+MIN_VISITS = 20
 
 
 @dataclass
@@ -81,13 +85,31 @@ class Calibration:
     notes: list[str] = field(default_factory=list)
 
 
+def spread_command(net: Network) -> PlantCommand:
+    """The plant's default command with each (r, d) split evenly over every hop-shortest next region.
+
+    The default sends everyone along one shortest path (ties to the lowest id), which leaves
+    some regions of the default case empty (region 13): no data to fit.  Spreading over the
+    equally short paths uses them without holding or metering anyone.
+    """
+    cmd = default_command(net)
+    dist = hop_distances(net)
+    src, dst = net.edges[:, 0], net.edges[:, 1]
+    for k, d in enumerate(net.destinations):
+        on_path = (dist[dst, d] == dist[src, d] - 1) & (dist[src, d] > 0)
+        share = on_path / np.maximum(np.bincount(src, weights=on_path, minlength=net.n_regions)[src], 1)
+        cmd.route[:, k, 0] = share
+    return cmd
+
+
 def measure_level(net: Network, scenario: str | None, directory: str | Path, layout: GridLayout | None,
                   seed: int, scale: float, max_steps: int | None = None) -> LevelRun:
     """One uncontrolled SUMO run at `scale` times the scenario's demand."""
     scn = build_scenario(net, scenario, directory, layout, seed=seed, demand_scale=scale)
     t0 = time.perf_counter()
+    cmd = spread_command(net)
     with SumoPlant(scn) as plant:
-        trace = run(plant, None, max_steps=max_steps)
+        trace = run(plant, lambda state: Decision(cmd), max_steps=max_steps)
     wall = time.perf_counter() - t0
     K = len(trace.records)
     n = np.array([r.density * net.length_km for r in trace.records]).reshape(K, net.n_regions)
@@ -152,8 +174,11 @@ def fit_runs(net: Network, runs: list[LevelRun], window: int = 5) -> Calibration
     fits, notes = [], []
     for r in range(net.n_regions):
         rid = net.region_ids[r]
-        if visits[r] < 1:
-            raise ValueError(f"region {rid!r}: no vehicle drove through it; raise the demand levels")
+        if visits[r] < MIN_VISITS:
+            notes.append(f"region {rid!r}: {visits[r]:g} vehicles drove through it; its source MFD kept")
+            fits.append(RegionFit(float(net.length_km[r]), float(net.v_free[r]), float(net.q_c[r]),
+                                  float(net.rho_c[r]), float(net.rho_j[r]), float(net.b_max[r]), False, False, 0))
+            continue
         L = float(km[r] / visits[r])
         rho = np.concatenate([_windows(x.n[:, r], window) for x in runs]) / L
         q = np.concatenate([_windows(x.outflow[:, r], window) for x in runs]) / ts_h

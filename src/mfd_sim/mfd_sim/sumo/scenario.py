@@ -57,8 +57,8 @@ class GridLayout:
     """How a region becomes streets: `block` x `block` intersections, `spacing_m` apart."""
 
     block: int = 3
-    spacing_m: float = 200.0
-    lanes: int = 1
+    spacing_m: float = 300.0
+    lanes: int = 2
     speed_mps: float = 13.89  # 50 km/h, an urban street
     battery_wh: float = 60000.0
     charge_power_w: float = 22000.0
