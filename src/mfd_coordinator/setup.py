@@ -21,6 +21,7 @@ setup(
         "bags": ["rosbags"],  # the recorder, replay and mfd-suite
         "experiments": ["matplotlib", "tqdm"],  # mfd-experiment, mfd-report
         "tools": ["rosbags"],  # mfd-bench, mfd-robustness (they start suites)
+        "sumo": ["mfd_sim[sumo]", "matplotlib"],  # mfd-sumo
     },
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
@@ -33,6 +34,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mfd-experiment = mfd_coordinator.experiments.cli:main",
+            "mfd-sumo = mfd_coordinator.experiments.sumo_cli:main",
             "mfd-bench = mfd_coordinator.tools.bench:main",
             "mfd-report = mfd_coordinator.experiments.cli:report_main",
             "coordinator = mfd_coordinator.ros.coordinator_node:main",

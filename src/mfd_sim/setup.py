@@ -15,6 +15,8 @@ setup(
         ("share/" + package_name + "/config", glob(package_name + "/config/*.yaml")),
     ],
     install_requires=["setuptools", "numpy", "pyyaml", "pydantic", "mfd_msgs_py"],
+    # mfd_sim.sumo: the microscopic simulation (SUMO's binaries, libsumo, its net reader, traci's constants)
+    extras_require={"sumo": ["eclipse-sumo", "libsumo", "sumolib", "traci", "matplotlib"]},
     zip_safe=False,
     maintainer="mfd-coordinator maintainers",
     maintainer_email="maintainers@mfd-coordinator.org",

@@ -1,0 +1,213 @@
+"""`mfd-sumo`: the coordinator in closed loop on a SUMO microsimulation of the network.
+
+    mfd-sumo [--network PATH] [--scenarios heavy] [--strategies proposed,wdm,none]
+             [--calibrate LEVELS] [--steps K] [--horizon H] [--control-period M]
+             [--solver ROUTE] [--time-limit S] [--seed S] [--jobs N]
+             [--block B] [--spacing M] [--lanes N] [--speed MPS] [--no-mfd] [--no-figures] --out DIR
+
+Writes to DIR: `metrics.csv` / `.json` / `.md` with `mfd-experiment`'s columns (mode "sumo"
+for the SUMO runs, "mpc" for the same strategies on the MFD plant), `runs/*.npz`,
+`run_info.json`, the SUMO scenario of each demand scenario in `sumo/<scenario>/` with a
+`sumo-gui`-loadable `uncontrolled.sumocfg`, and the figures (`sumo_travel_times_*.png`,
+`sumo_accumulation_*.png`; with `--calibrate`: `calibration/calibrated.yaml`, the network
+file the runs then use, and `calibration.png`).  Strategy "none": no coordinator.
+
+Exit status: 0 done, 1 a run failed, 2 bad options or network file.  See docs/sumo.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from datetime import datetime, timezone
+from pathlib import Path
+
+import yaml
+
+from mfd_coordinator.experiments.cli import UsageError, _names, _positive_float, _positive_int
+from mfd_coordinator.experiments.outputs import (
+    CONFIG_COPY,
+    command_line,
+    git_revision,
+    machine_info,
+    markdown_table,
+    package_versions,
+    save_trajectory,
+    usable_cpus,
+    write_json,
+    write_metrics,
+)
+from mfd_coordinator.experiments.runs import RunSpec, failed_output, seed_everything
+from mfd_coordinator.experiments.sumo_runs import NO_CONTROL, execute_mfd_run, execute_sumo_run
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
+from mfd_coordinator.lp.solvers import ROUTES
+from mfd_sim.network import ConfigError, load_network, packaged_config
+
+SUMO_STRATEGIES = (*STRATEGIES, NO_CONTROL)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="mfd-sumo",
+        description="Run strategies in closed loop on a SUMO microsimulation of the network (and on the MFD plant "
+        "beside it); write metrics, trajectories and figures to --out.",
+    )
+    ap.add_argument("--network", metavar="PATH", help="network YAML (default: the packaged manhattan16.yaml)")
+    ap.add_argument("--scenarios", type=_names, metavar="LIST", default=["heavy"],
+                    help="comma-separated scenario names of the network file (default: heavy)")
+    ap.add_argument("--strategies", type=_names, metavar="LIST", default=["proposed", "wdm", NO_CONTROL],
+                    help=f"comma-separated, from {','.join(SUMO_STRATEGIES)} (default: proposed,wdm,none)")
+    ap.add_argument("--calibrate", type=_levels, metavar="LEVELS",
+                    help="first fit an MFD per region from uncontrolled SUMO runs at these multiples of the first "
+                    "scenario's demand (e.g. 0.25,0.5,0.75,1), and run on the fitted network file")
+    ap.add_argument("--steps", type=_positive_int, metavar="K",
+                    help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
+    ap.add_argument("--horizon", type=_positive_int, metavar="H", default=DEFAULT_HORIZON,
+                    help=f"prediction horizon in steps (default: {DEFAULT_HORIZON})")
+    ap.add_argument("--control-period", type=_positive_int, metavar="M", default=1,
+                    help="re-solve every M steps (default: 1)")
+    ap.add_argument("--solver", choices=ROUTES, default="highs", metavar="ROUTE",
+                    help=f"solver route, one of {', '.join(ROUTES)} (default: highs)")
+    ap.add_argument("--time-limit", type=_positive_float, metavar="S", help="time limit per solve in seconds")
+    ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the street network, demand and SUMO")
+    ap.add_argument("--jobs", type=_positive_int, metavar="N",
+                    help="SUMO runs at a time, one process each (default: usable cores, at most the runs)")
+    ap.add_argument("--block", type=_positive_int, default=3, metavar="B", help="intersections per region side (3)")
+    ap.add_argument("--spacing", type=_positive_float, default=300.0, metavar="M", help="street length, m (300)")
+    ap.add_argument("--lanes", type=_positive_int, default=2, metavar="N", help="lanes per direction (2)")
+    ap.add_argument("--speed", type=_positive_float, default=13.89, metavar="MPS", help="speed limit, m/s (13.89)")
+    ap.add_argument("--no-mfd", action="store_true", help="skip the same runs on the MFD plant")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figures")
+    ap.add_argument("--out", required=True, metavar="DIR", help="output directory (created; files in it replaced)")
+    return ap
+
+
+def _levels(text: str) -> list[float]:
+    try:
+        levels = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not levels or any(not x > 0 for x in levels):
+        raise argparse.ArgumentTypeError(f"need positive demand multiples, got {text!r}")
+    return levels
+
+
+def _sumo_worker(scn, spec):
+    try:
+        return execute_sumo_run(scn, spec)
+    except Exception as err:  # a failed run is a row with its error, the others go on
+        return failed_output(spec, err, traceback.format_exc())
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from mfd_sim.sumo.calibration import calibrate, calibrated_network_dict, calibration_figure, write_network_yaml
+    from mfd_sim.sumo.scenario import GridLayout, build_scenario, grid_shape, write_gui_config
+
+    try:
+        source = Path(args.network) if args.network else packaged_config()
+        net = load_network(source)
+        grid_shape(net)
+        bad = [s for s in args.strategies if s not in SUMO_STRATEGIES]
+        if bad:
+            raise UsageError(f"--strategies: unknown {', '.join(bad)} (one of {', '.join(SUMO_STRATEGIES)})")
+        unknown = [s for s in args.scenarios if s not in net.scenarios]
+        if unknown:
+            raise UsageError(f"--scenarios: unknown {', '.join(unknown)} (the file has {', '.join(net.scenarios)})")
+        layout = GridLayout(block=args.block, spacing_m=args.spacing, lanes=args.lanes, speed_mps=args.speed)
+    except (ConfigError, UsageError) as err:
+        print(f"mfd-sumo: {err}", file=sys.stderr)
+        return 2
+    seed_everything(args.seed)
+    out = Path(args.out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    info = {
+        "command": command_line(argv),
+        "options": {k: v for k, v in vars(args).items()},
+        "network_source": str(source),
+        "git": git_revision(),
+        "versions": package_versions(),
+        "machine": machine_info(),
+        "started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    write_json(out / "run_info.json", info)
+
+    if args.calibrate:
+        print(f"mfd-sumo: calibrating at {args.calibrate} x {args.scenarios[0]} demand", file=sys.stderr)
+        cal = calibrate(net, args.scenarios[0], out / "calibration", args.calibrate, layout, args.seed,
+                        progress=lambda r: print(f"  level {r.scale:g}: {r.steps} steps, {r.wall_s:.0f} s",
+                                                 file=sys.stderr))
+        info["calibration"] = {"levels": args.calibrate, "notes": cal.notes,
+                               "wall_s": [r.wall_s for r in cal.levels], "steps": [r.steps for r in cal.levels]}
+        if not args.no_figures:
+            calibration_figure(out / "calibration.png", cal)
+        try:
+            data = calibrated_network_dict(yaml.safe_load(source.read_text()), cal)
+        except ConfigError as err:
+            write_json(out / "run_info.json", info)
+            print(f"mfd-sumo: the fitted MFDs make no valid network file: {err}", file=sys.stderr)
+            return 1
+        source = write_network_yaml(out / "calibration" / "calibrated.yaml", data, cal)
+        net = load_network(source)
+    (out / CONFIG_COPY).write_text(source.read_text())
+
+    scenarios = {}
+    for sc in args.scenarios:
+        scenarios[sc] = build_scenario(net, sc, out / "sumo" / sc, layout, seed=args.seed)
+        write_gui_config(scenarios[sc])
+    specs = [RunSpec(sc, st, "sumo", args.horizon, args.control_period, args.solver, args.time_limit, args.steps,
+                     args.seed) for sc in args.scenarios for st in args.strategies]
+    jobs = args.jobs or min(usable_cpus(), len(specs))
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as pool:
+            outputs = list(pool.map(_sumo_worker, [scenarios[s.scenario] for s in specs], specs))
+    else:
+        outputs = [_sumo_worker(scenarios[s.scenario], s) for s in specs]
+    mfd = []
+    if not args.no_mfd:
+        mfd = [execute_mfd_run(net, RunSpec(s.scenario, s.strategy, "mpc", args.horizon, args.control_period,
+                                            args.solver, args.time_limit, args.steps, args.seed)) for s in specs]
+    for o in outputs + mfd:
+        if o.trajectory is not None:
+            save_trajectory(out / "runs" / f"{o.row['mode']}__{o.spec.scenario}__{o.spec.strategy}.npz", o.trajectory)
+    rows = [o.row for o in outputs + mfd]
+    write_metrics(out, rows)
+    tables = tables_text(rows)
+    (out / "metrics.md").write_text(tables)
+    if not args.no_figures:
+        from mfd_coordinator.experiments.sumo_figures import accumulation_figure, travel_times_figure
+
+        for sc in args.scenarios:
+            sumo_runs = {o.spec.strategy: o.trajectory for o in outputs if o.spec.scenario == sc and o.trajectory}
+            mfd_runs = {o.spec.strategy: o.trajectory for o in mfd if o.spec.scenario == sc and o.trajectory}
+            if sumo_runs:
+                travel_times_figure(out / f"sumo_travel_times_{sc}.png", sc, sumo_runs)
+                accumulation_figure(out / f"sumo_accumulation_{sc}.png", net, sc, sumo_runs, mfd_runs)
+    failed = [o for o in outputs + mfd if o.error]
+    info["finished_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    info["wall_time_s"] = time.perf_counter() - t0
+    info["sumo_counts"] = {o.spec.key: o.extra.get("counts", {}) for o in outputs}
+    info["failed_runs"] = {o.spec.key: o.error for o in failed}
+    write_json(out / "run_info.json", info)
+    for o in failed:
+        print(f"mfd-sumo: {o.spec.label} failed: {o.error}\n{o.traceback}", file=sys.stderr)
+    print(tables)
+    return 1 if failed else 0
+
+
+def tables_text(rows: list[dict]) -> str:
+    """The headline table of the SUMO runs, then of the same strategies on the MFD plant."""
+    parts = []
+    for mode, title in (("sumo", "SUMO"), ("mpc", "MFD plant")):
+        sel = [r for r in rows if r.get("mode") == mode]
+        if sel:
+            parts.append(f"### {title}\n\n{markdown_table(sel)}\n")
+    return "\n".join(parts)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

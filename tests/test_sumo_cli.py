@@ -1,0 +1,52 @@
+"""`mfd-sumo` on the small case: the table has mfd-experiment's columns, the figures and GUI file are written."""
+
+import csv
+
+import pytest
+import yaml
+
+pytest.importorskip("libsumo")
+
+from mfd_coordinator.experiments.outputs import COLUMNS  # noqa: E402
+from mfd_coordinator.experiments.sumo_cli import main  # noqa: E402
+from sumo_cases import small_net_dict  # noqa: E402
+
+
+@pytest.fixture
+def network_file(tmp_path):
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump(small_net_dict()))
+    return path
+
+
+@pytest.mark.slow
+def test_mfd_sumo_writes_the_experiment_table_figures_and_a_gui_configuration(tmp_path, network_file):
+    out = tmp_path / "out"
+    rc = main(["--network", str(network_file), "--scenarios", "short", "--strategies", "proposed,none",
+               "--block", "2", "--spacing", "150", "--horizon", "10", "--jobs", "1", "--out", str(out)])
+    assert rc == 0
+    with open(out / "metrics.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == COLUMNS
+    table = [dict(zip(rows[0], r)) for r in rows[1:]]
+    assert [(r["mode"], r["strategy"]) for r in table] == [
+        ("sumo", "proposed"), ("sumo", "none"), ("mpc", "proposed"), ("mpc", "none")]
+    for r in table:
+        assert r["all_exited"] == "true"
+        assert float(r["vehicles_exited"]) == pytest.approx(float(r["vehicles_requested"]), rel=1e-9)
+        assert r["error"] == ""
+    assert table[0]["vehicles_requested"] == "80.0"  # SUMO counts vehicles, the MFD plant a fluid
+    assert table[0]["solves"] == table[0]["steps"] and table[1]["solves"] == "0"
+    for name in ("sumo_travel_times_short.png", "sumo_accumulation_short.png", "sumo/short/uncontrolled.sumocfg",
+                 "runs/sumo__short__proposed.npz", "runs/mpc__short__none.npz", "run_info.json"):
+        assert (out / name).is_file(), name
+
+
+def test_bad_options_name_the_option(tmp_path, network_file, capsys):
+    assert main(["--network", str(network_file), "--strategies", "best", "--out", str(tmp_path)]) == 2
+    assert "--strategies: unknown best" in capsys.readouterr().err
+    assert main(["--network", str(network_file), "--scenarios", "rush", "--out", str(tmp_path)]) == 2
+    assert "--scenarios: unknown rush" in capsys.readouterr().err
+    assert main(["--network", str(network_file), "--block", "1", "--scenarios", "short", "--out",
+                 str(tmp_path)]) == 2
+    assert "layout.block" in capsys.readouterr().err
