@@ -42,6 +42,7 @@ class SimSession:
         forecast_steps: int = 60,
         forecast_noise: float = 0.0,
         seed: int = 0,
+        plant=None,
     ):
         if forecast_steps < 1:
             raise ValueError(f"forecast_steps: need at least 1, got {forecast_steps}")
@@ -50,7 +51,8 @@ class SimSession:
         self.net = net
         self.scenario = scenario
         self.dims = dims_of(net)
-        self.plant = Plant(net, scenario)
+        # any object with the plant's shape (`runner.Steppable`): the SUMO bridge is one
+        self.plant = plant if plant is not None else Plant(net, scenario)
         self.limit = net.max_steps if max_steps <= 0 else min(max_steps, net.max_steps)
         self.forecast_steps = forecast_steps
         self.forecast_noise = forecast_noise

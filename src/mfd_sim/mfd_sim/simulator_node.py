@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -40,7 +41,14 @@ DESCRIPTION = (
 PARAMS = (
     Param("network_config", "", "network YAML file; empty: the packaged 16-region Manhattan grid"),
     Param("scenario", "", "demand scenario of the network file; empty: its default_scenario"),
-    Param("seed", 0, "seed of the forecast error (forecast_noise); the plant itself is deterministic", minimum=0),
+    Param("seed", 0, "seed of the forecast error (forecast_noise) and of the SUMO scenario; the MFD plant itself "
+          "is deterministic", minimum=0),
+    Param("plant", "mfd", "mfd: the regional MFD plant; sumo: a SUMO microsimulation of the network "
+          "(mfd_sim.sumo, docs/sumo.md)", ("mfd", "sumo")),
+    Param("sumo_dir", "", "plant sumo: directory for the generated SUMO files; empty: a new temporary one"),
+    Param("sumo_block", 3, "plant sumo: intersections per region side", minimum=2),
+    Param("sumo_spacing_m", 300.0, "plant sumo: street length between intersections, m", minimum=60),
+    Param("sumo_lanes", 2, "plant sumo: lanes per direction", minimum=1),
     Param("mode", "lockstep", "lockstep: step when the command for the step arrived (or timeout); "
           "timer: step every T_s / real_time_factor of wall time", ("lockstep", "timer")),
     Param("real_time_factor", 60.0, "timer mode: simulated seconds per wall-clock second", minimum=0, above=True),
@@ -84,8 +92,10 @@ class SimulatorNode(Node):
         super().__init__("simulator", context=context, parameter_overrides=overrides(PARAMS, params))
         self.p = p = declare_params(self, PARAMS)
         net = load_network(p.network_config or None)
+        scenario = net.scenario(p.scenario or None)
+        self.plant = self._sumo_plant(net, scenario) if p.plant == "sumo" else None
         self.session = SimSession(
-            net, net.scenario(p.scenario or None), p.max_steps, p.forecast_steps, p.forecast_noise, p.seed
+            net, scenario, p.max_steps, p.forecast_steps, p.forecast_noise, p.seed, plant=self.plant
         )
         self.finished = False
         self.exit_code = 0
@@ -102,6 +112,22 @@ class SimulatorNode(Node):
             f"network {net.name!r}, scenario {self.session.scenario.name!r}, mode {p.mode}, "
             f"up to {self.session.limit} steps of {net.sampling_time_s:g} s"
         )
+
+    def _sumo_plant(self, net, scenario):
+        from .sumo.bridge import SumoPlant
+        from .sumo.scenario import GridLayout, build_scenario
+
+        p = self.p
+        directory = p.sumo_dir or tempfile.mkdtemp(prefix="mfd-sumo-")
+        layout = GridLayout(block=p.sumo_block, spacing_m=p.sumo_spacing_m, lanes=p.sumo_lanes)
+        scn = build_scenario(net, scenario, directory, layout, seed=p.seed)
+        self.get_logger().info(f"SUMO scenario in {directory}: {len(scn.trips)} vehicles")
+        return SumoPlant(scn, seed=p.seed)
+
+    def destroy_node(self):
+        if getattr(self, "plant", None) is not None:
+            self.plant.close()
+        return super().destroy_node()
 
     # -- start-up -------------------------------------------------------------------
     def _ready(self) -> bool:
@@ -213,6 +239,8 @@ class SimulatorNode(Node):
             if not pub.wait_for_all_acked(Duration(seconds=FINAL_ACK_S)):
                 self.get_logger().warning(f"{topic}: not every subscriber acknowledged the last message "
                                           f"within {FINAL_ACK_S:g} s")
+        if self.plant is not None:  # SUMO: the run is over, free libsumo for the next one
+            self.plant.close()
         results = self.results()
         if self.p.results_path:
             path = Path(self.p.results_path)
