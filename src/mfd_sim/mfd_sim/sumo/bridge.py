@@ -238,6 +238,9 @@ class SumoPlant:
         ts, tally = self.ts, self._tally
         for vid in ts.simulation.getDepartedIDList():
             v = self.vehicles[vid]
+            if v.status != PENDING:  # back on the street after waiting to leave a parking place
+                ts.vehicle.subscribe(vid, (_ROAD, _DISTANCE))
+                continue
             v.status, v.edge = NETWORK, v.trip.from_edge
             v.region = self.scn.edge_region[v.edge]
             v.regions.append(v.region)
@@ -491,9 +494,15 @@ class SumoPlant:
         if abs(present - st.requested) > 0.5:
             raise InvariantViolation(f"step {st.step - 1}: vehicles not conserved: requested {st.requested:g}, "
                                      f"present + exited {present:g}")
-        bridge = sum(1 for vid in self._live if self.vehicles[vid].status != PENDING)
-        in_sumo = len(self.ts.vehicle.getIDList()) + len(self._teleporting)
-        if in_sumo != bridge:
-            raise InvariantViolation(f"step {st.step - 1}: SUMO has {in_sumo} vehicles (teleports included), "
-                                     f"the bridge counts {bridge} in the network, queues and chargers")
+        bridge = {vid for vid in self._live if self.vehicles[vid].status != PENDING}
+        on_streets = set(self.ts.vehicle.getIDList())
+        if on_streets - bridge:
+            raise InvariantViolation(f"step {st.step - 1}: SUMO has vehicles the bridge does not count in the "
+                                     f"network, queues or chargers: {sorted(on_streets - bridge)[:5]}")
+        for vid in bridge - on_streets - self._teleporting:
+            # a vehicle leaving a parking place onto a full street is off the streets until a
+            # gap opens; it has left the station, so the bridge counts it in the network
+            if self.vehicles[vid].status != NETWORK or self.ts.vehicle.getRoadID(vid) != "":
+                raise InvariantViolation(f"step {st.step - 1}: vehicle {vid} ({self.vehicles[vid].status}) is "
+                                         "not in SUMO's network")
         return abs(present - st.requested) / max(1.0, st.requested)
