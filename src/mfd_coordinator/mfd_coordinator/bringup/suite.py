@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", help="demand scenario (default: the network's default)")
     ap.add_argument("--strategy", choices=STRATEGIES)
     ap.add_argument("--horizon", type=int, help="prediction horizon in steps")
+    ap.add_argument("--plant", choices=("mfd", "sumo"),
+                    help="the simulator's plant: the MFD plant (default) or a SUMO microsimulation (docs/sumo.md)")
     ap.add_argument("--steps", type=int, help="stop after this many steps (default: until the network is empty)")
     ap.add_argument("--out", help="output directory (default: results/suite/<date>-<time>)")
     ap.add_argument("--no-record", action="store_true", help="run without the recorder")
@@ -145,12 +147,15 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         ("network_config", args.config, (sim, coord)),
         ("scenario", args.scenario, (sim,)),
         ("max_steps", args.steps, (sim,)),
+        ("plant", args.plant, (sim,)),
         ("strategy", args.strategy, (coord,)),
         ("horizon", args.horizon, (coord,)),
     ):
         if value is not None:
             for params in target:
                 params[key] = str(Path(value).resolve()) if key == "network_config" else value
+    if args.plant == "sumo":
+        sim["sumo_dir"] = str(out / "sumo")
     if args.horizon is not None and _file_param(args.params_file, "simulator", "forecast_steps") is None:
         sim["forecast_steps"] = max(60, args.horizon)  # the coordinator must see its whole horizon
     children = {}
