@@ -8,7 +8,7 @@ H      ?= 20   # = mfd_coordinator.lp.problem.DEFAULT_HORIZON, the default of ev
 M      ?= 1
 JOBS   ?= 2
 
-.PHONY: setup run experiment suite test test-fast lint bench clean
+.PHONY: setup run experiment suite sumo test test-fast lint bench clean
 
 $(BIN)/.installed: requirements.txt src/*/setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ experiment: setup
 suite: setup
 	rm -rf $(OUT)/suite
 	$(BIN)/mfd-suite --params-file config/suite.params.yaml --horizon $(H) --steps 60 --out $(OUT)/suite
+
+# the default case in SUMO under the coordinator: MFD fitted from SUMO first, then heavy demand (docs/sumo.md)
+sumo: setup
+	$(BIN)/mfd-sumo --calibrate 0.25,0.5,0.75,1 --scenarios heavy --strategies proposed,wdm,none \
+		--horizon $(H) --control-period $(M) --jobs $(JOBS) --out $(OUT)/sumo
 
 bench: setup
 	$(BIN)/mfd-bench --out bench-results
