@@ -1,8 +1,9 @@
 """A triangular MFD per region fitted from uncontrolled SUMO runs, written as a network file.
 
-For each demand level (a multiple of the scenario's demand) one uncontrolled run (the
-plant's default command, with route shares spread over all shortest paths:
-`spread_command`) records, every step and for every region: its accumulation
+For each demand level (a multiple of the scenario's demand, spread evenly over every
+region as origin and destination: `loading_network`) one uncontrolled run (the plant's
+default command, with route shares spread over all shortest paths: `spread_command`)
+records, every step and for every region: its accumulation
 `n_r` (vehicles driving in it), its trip-completion flow (vehicles leaving it: over a
 boundary, into a station, at their destination) and the vehicles crossing each boundary.
 
@@ -17,7 +18,7 @@ boundary, into a station, at their destination) and the vehicles crossing each b
   the region, `rho_J` is not measured: it keeps the source network's ratio
   `rho_J / rho_c`, and the result says so (`rho_j_measured`).
 * `B_max`: the 95th percentile of the windows' flows over the busiest boundary into the
-  region (its entry flow for an origin, if larger): an observed value, so a lower bound
+  region or of its entry flow, whichever is larger: an observed value, so a lower bound
   of the capacity under uncontrolled demand; where fewer than `MIN_CROSSINGS` vehicles
   ever crossed into it, the source network's value is kept (`b_max_measured`).
 
@@ -27,6 +28,7 @@ Nothing is tuned to a strategy; the fitted values are reported as they come out.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,10 +104,26 @@ def spread_command(net: Network) -> PlantCommand:
     return cmd
 
 
+def loading_network(net: Network, scenario: str | None) -> Network:
+    """`net` with every region an origin and a destination, the scenario's demand spread evenly over them.
+
+    The MFD is a property of a region: to measure it, every region must be loaded up to
+    congestion, which the case's own O-D pairs do not do (the default case's region 13 is
+    on no shortest path between them).
+    """
+    R = net.n_regions
+    sc = net.scenario(scenario)
+    every = np.arange(R)
+    spread = dataclasses.replace(sc, od_split=np.full((R, R), 1.0 / (R * R)))
+    return dataclasses.replace(net, origins=every, destinations=every, scenarios={sc.name: spread},
+                               default_scenario=sc.name)
+
+
 def measure_level(net: Network, scenario: str | None, directory: str | Path, layout: GridLayout | None,
                   seed: int, scale: float, max_steps: int | None = None) -> LevelRun:
-    """One uncontrolled SUMO run at `scale` times the scenario's demand."""
-    scn = build_scenario(net, scenario, directory, layout, seed=seed, demand_scale=scale)
+    """One uncontrolled SUMO run at `scale` times the scenario's demand, spread over every region."""
+    net = loading_network(net, scenario)
+    scn = build_scenario(net, None, directory, layout, seed=seed, demand_scale=scale)
     t0 = time.perf_counter()
     cmd = spread_command(net)
     with SumoPlant(scn) as plant:
@@ -186,10 +204,9 @@ def fit_runs(net: Network, runs: list[LevelRun], window: int = 5) -> Calibration
         into = [e for e, (a, b) in enumerate(net.edges) if b == r]
         crossings = sum(x.transfers[:, into].sum() for x in runs)
         flows = [np.concatenate([_windows(x.transfers[:, e], window) for x in runs]) / ts_h for e in into]
-        if r in net.origins:
-            o = int(np.nonzero(net.origins == r)[0][0])
-            flows.append(np.concatenate([_windows(x.admitted[:, o], window) for x in runs]) / ts_h)
-            crossings += sum(x.admitted[:, o].sum() for x in runs)
+        # every region is an origin of the loading runs (`loading_network`): its entry flow too
+        flows.append(np.concatenate([_windows(x.admitted[:, r], window) for x in runs]) / ts_h)
+        crossings += sum(x.admitted[:, r].sum() for x in runs)
         b_measured = crossings >= MIN_CROSSINGS
         b_max = max(float(np.percentile(f, 95)) for f in flows) if b_measured else float(net.b_max[r])
         if v_f * ts_h > L:
