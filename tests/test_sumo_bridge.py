@@ -173,3 +173,25 @@ def test_one_simulation_at_a_time(tmp_path):
             SumoPlant(scn)
     with SumoPlant(scn) as plant:  # closed: a new one starts
         plant.step(None)
+
+
+def test_perimeter_metering_holds_vehicles_at_the_boundary_streets(tmp_path):
+    scn = scenario(tmp_path, shares=(1.0, 0.0, 0.0))
+    net = scn.net
+    meter = default_command(net)
+    out_of_1 = [e for e, (a, _) in enumerate(net.edges) if a == 0]
+    meter.route[out_of_1] = 0.0  # region 1 sends nothing on: every share 0, all of its sending flow held
+    with SumoPlant(scn) as plant:
+        held = []
+        for _ in range(6):
+            rec = plant.step(meter)
+            held.append(rec.metered)
+            assert plant.transfers[-1][out_of_1].sum() == 0  # nobody crossed out of region 1
+        waiting_in_1 = plant.state.n[0].sum()
+        assert max(held) > 0 and waiting_in_1 >= held[-1] > 0
+        gated = [vid for vid, v in plant.vehicles.items() if v.status == NETWORK and v.region == 0]
+        assert any(libsumo.vehicle.isStopped(vid) for vid in gated)  # stopped at the end of a boundary street
+        for _ in range(3):
+            rec = plant.step(None)  # the default command meters nothing: the gates open
+        assert rec.metered == 0
+        assert sum(t[out_of_1].sum() for t in plant.transfers[-3:]) >= held[-1]

@@ -43,7 +43,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..command import PlantCommand, clamped_command, default_command, validate_command
+from ..command import PlantCommand, clamped_command, default_command, outflow_share_sum, validate_command
+from ..model import sending_flow
 from ..plant import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
 from .scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
 
@@ -119,6 +120,11 @@ class SumoPlant:
         self._paths: dict = {}
         self._teleporting: set[str] = set()  # driving, but off SUMO's streets while SUMO moves them out of a jam
         self._edge_of = {(int(a), int(b)): e for e, (a, b) in enumerate(net.edges)}
+        self._boundary_of = {b: self._edge_of[rj] for rj, streets in scn.boundary_edges.items() for b in streets}
+        self._budget = np.full(len(net.edges), np.inf)
+        self._gate_carry = np.zeros(len(net.edges))
+        self._gated: list[deque] = [deque() for _ in range(len(net.edges))]  # vehicles held at each edge's gates
+        self._gate_of: dict[str, int] = {}
         # per step, for the calibration: vehicles leaving each region (over a boundary, to a
         # station, at their destination), crossing each directed region edge, and the street
         # distance driven inside each region by vehicles that have left it
@@ -127,7 +133,7 @@ class SumoPlant:
         self.region_km = np.zeros(R)
         self.region_visits = np.zeros(R)
         self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0, "stops_skipped_by_teleport": 0,
-                       "teleports": 0}
+                       "teleports": 0, "gate_errors": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
                "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
                "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
@@ -176,6 +182,8 @@ class SumoPlant:
             self._buffers[tr.origin][tr.dest][tr.group].append(tr)
             tally["demand"] += 1
         self._admit(cmd, k)
+        self._budget = self._budgets(cmd)
+        self._open_gates()
         for r in range(net.n_regions):
             self._release_budget[r] = sum(
                 cmd.queue_release[r, self.vehicles[v].trip.dest, self.vehicles[v].group] for v in self._queued[r])
@@ -201,7 +209,7 @@ class SumoPlant:
             turned_back=float(tally["turned_back"]),
             held_release=0.0,
             boundary_limited=0,
-            metered=0.0,
+            metered=float(len(self._gate_of)),
             **state_fields(net, self.state),
             conservation_rel_error=rel_err,
             exits_by_destination=self._exits.copy(),
@@ -295,7 +303,9 @@ class SumoPlant:
                 r = self.scn.edge_region[road]
                 if r != v.region:
                     self._left(vid, v)
-                    self._cross[self._edge_of[(v.region, r)]] += 1
+                    e = self._edge_of.get((v.region, r))
+                    if e is not None:  # else a teleport jumped over a region
+                        self._cross[e] += 1
                     v.region = r
                     v.regions.append(r)
                     tally["transferred"] += 1
@@ -306,6 +316,55 @@ class SumoPlant:
                         v.decide = True
             if v.decide and road != v.wait_edge:
                 self._decide(vid, v)
+            e = self._boundary_of.get(road)
+            if e is not None and self._cross[e] >= self._budget[e] and vid not in self._gate_of:
+                self._close_gate(vid, road, e)
+
+    # -- perimeter metering: a gate at the end of each boundary street ------------
+
+    def _budgets(self, cmd: PlantCommand) -> np.ndarray:
+        """(E,) vehicles that may cross each directed region edge this step; inf where nothing is metered.
+
+        A command meters a layer by sending less than its whole sending flow (shares summing
+        to less than 1). Over a boundary of a metered region it lets through what the plant
+        would: the shares of the sending flow `S_rdl` at the measured state, the model's
+        MFD being the network file's (calibrated) one.
+        """
+        net = self.net
+        S = sending_flow(net, self.state.n)
+        held = (outflow_share_sum(net, cmd) < 1.0 - 1e-6) & (S > 0)
+        metered = held.any(axis=(1, 2))
+        want = (cmd.route * S[net.edges[:, 0]]).sum(axis=(1, 2)) + self._gate_carry
+        budget = np.floor(want + 1e-9)
+        self._gate_carry = np.where(metered[net.edges[:, 0]], np.clip(want - budget, 0.0, 1.0), 0.0)
+        return np.where(metered[net.edges[:, 0]], budget, np.inf)
+
+    def _open_gates(self) -> None:
+        """At a step's start: let through, front first, as many gated vehicles as each edge's new budget."""
+        for e, queue in enumerate(self._gated):
+            n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
+            for _ in range(n):
+                vid = queue.popleft()
+                del self._gate_of[vid]
+                if self.vehicles[vid].status != NETWORK:
+                    continue
+                try:
+                    if self.ts.vehicle.isStopped(vid):
+                        self.ts.vehicle.resume(vid)
+                    else:  # still on its way to the gate
+                        self.ts.vehicle.replaceStop(vid, 0, "")
+                except self.ts.TraCIException:
+                    self.counts["gate_errors"] += 1
+
+    def _close_gate(self, vid: str, road: str, e: int) -> None:
+        lane = self.ts.vehicle.getLaneIndex(vid)
+        try:
+            self.ts.vehicle.setStop(vid, road, pos=self.scn.edge_length[road] - 1.0, laneIndex=lane,
+                                    duration=QUEUE_PARK_S)
+        except self.ts.TraCIException:  # too close to stop: it crosses, over the budget
+            return
+        self._gate_of[vid] = e
+        self._gated[e].append(vid)
 
     def _after_teleport(self, vid: str, v: _Veh) -> None:
         """A teleport (SUMO's way out of a jam) skips the stops it jumps over: free what was held."""
