@@ -30,9 +30,13 @@ The command, step by step (`PlantCommand`'s shares):
   (and it draws "connect" by the `connect` share), else a place in the queue if there is
   one; else it is turned back and draws again among the neighbours.  Queued EVs take the
   chargers that free up, as many per step as the `queue_release` shares allow;
-* perimeter metering (shares summing to less than 1) is not applied: the shares are
-  renormalised, so a metered command moves vehicles as an unmetered one would (see
-  docs/sumo.md).
+* perimeter metering: where a command holds part of a region's sending flow (a layer's
+  shares sum to less than 1), every boundary street out of that region has a gate at its
+  end that lets through, per step, the command's route shares of the sending flow at the
+  measured state (`sending_flow` of the network file's MFD); a vehicle arriving at a
+  closed gate stops there (a red light) and keeps counting in its region; at the next
+  step the gates let the held vehicles through, front first, as far as the new budget
+  goes.  The draw of where a vehicle goes uses the shares renormalised.
 """
 
 from __future__ import annotations
