@@ -1,0 +1,571 @@
+"""`SumoPlant`: SUMO stepped one sampling interval at a time, measured and commanded like the plant.
+
+It has the plant's shape (`net`, `scenario`, `state`, `step(command) -> StepRecord`), so
+`mfd_sim.runner.run` and the coordinator drive it unchanged.  No ROS.
+
+Every vehicle that requested entry is in exactly one place, kept in the bridge's own book
+and checked against SUMO every step:
+
+* **buffer** (`PlantState.buffer`): requested, not admitted yet, or admitted and waiting
+  for SUMO to find room to insert it (its insertion backlog);
+* **network** (`n`): driving; its region is the region of the last street it was on
+  (streets belong to the region they start from, junctions are passed in that street's
+  region), its group its charging demand (0 once it has charged);
+* **queue** (`queue`): parked in the queue area of a station;
+* **charging** (`release`): parked at a station's chargers, in the slot of the step its
+  parking ends;
+* **exited**: arrived at its destination street.
+
+The command, step by step (`PlantCommand`'s shares):
+
+* admission: of the vehicles waiting at an origin for (d, l), `admission` x waiting are
+  handed to SUMO this step (fractions carried to the next step); the rest stay in the
+  buffer, which is insertion held at the origin;
+* route guidance, charging and exit: when a vehicle enters a region (or departs, or leaves
+  a charger) it draws where it leaves the region for, with probabilities in proportion to
+  the command's shares of its layer: a neighbour j (then it is routed, fastest path, to
+  the boundary street into j that is quickest for its trip), the station of this region
+  (EVs with demand), or its destination street (group 0 in its destination region);
+* charging stations: an EV sent to a station gets a charger held for it if one is free
+  (and it draws "connect" by the `connect` share), else a place in the queue if there is
+  one; else it is turned back and draws again among the neighbours.  Queued EVs take the
+  chargers that free up, as many per step as the `queue_release` shares allow;
+* perimeter metering: where a command holds part of a region's sending flow (a layer's
+  shares sum to less than 1), every boundary street out of that region has a gate at its
+  end that lets through, per step, the command's route shares of the sending flow at the
+  measured state (`sending_flow` of the network file's MFD); a vehicle arriving at a
+  closed gate stops there (a red light) and keeps counting in its region; at the next
+  step the gates let the held vehicles through, front first, as far as the new budget
+  goes.  The draw of where a vehicle goes uses the shares renormalised.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..command import PlantCommand, clamped_command, default_command, outflow_share_sum, validate_command
+from ..model import sending_flow
+from ..plant import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
+from .scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
+
+BUFFER, PENDING, NETWORK, QUEUE, CHARGING, EXITED = "buffer", "pending", "network", "queue", "charging", "exited"
+QUEUE_PARK_S = 1e7  # a queued EV stays parked until the bridge releases it
+_ROAD = 0x50  # traci.constants.VAR_ROAD_ID
+_DISTANCE = 0x84  # traci.constants.VAR_DISTANCE (odometer, m)
+
+_open = [False]  # libsumo runs one simulation per process
+
+
+@dataclass
+class _Veh:
+    trip: Trip
+    group: int
+    status: str = BUFFER
+    region: int = -1
+    edge: str = ""
+    decide: bool = False  # entered a region (or departed, or left a charger): choose where to go
+    wait_edge: str = ""  # decision deferred until it leaves this street
+    target: str = ""  # "exit", "edge", "charge", "queue"
+    station: int = -1
+    goal: int = -1  # the region a vehicle routed to a neighbour is sent to
+    release_s: float = 0.0
+    queued_s: float = 0.0
+    regions: list = field(default_factory=list)  # regions passed, in order (for tests and figures)
+    charged_at: int = -1  # region of the station it charged at
+    charge_start_s: float = -1.0
+    charge_end_s: float = -1.0
+    admitted_s: float = -1.0
+    odo: float = 0.0  # odometer (m) when it entered its region
+    last_odo: float = 0.0
+    exited_s: float = -1.0
+
+
+class SumoPlant:
+    """A SUMO run of `scn` (libsumo, in this process; one at a time).  Close it, or use `with`."""
+
+    def __init__(self, scn: SumoScenario, *, seed: int | None = None, teleport_s: float = 300.0,
+                 extra_args: tuple[str, ...] = ()):
+        import libsumo
+
+        if _open[0]:
+            raise RuntimeError("SumoPlant: libsumo runs one simulation per process; close the other one first")
+        if not teleport_s > 0 and teleport_s != -1:
+            raise ValueError(f"teleport_s: must be positive or -1 (never), got {teleport_s!r}")
+        self.ts = libsumo
+        self.scn = scn
+        self.net = scn.net
+        self.scenario = scn.scenario
+        net = self.net
+        self.state = empty_state(net)
+        self._seed = scn.seed if seed is None else seed
+        self._rng = np.random.default_rng(self._seed)
+        self._default = default_command(net)
+        self._cmd = self._default
+        self._ts = float(net.sampling_time_s)
+        O, D, G, R = len(net.origins), len(net.destinations), net.n_groups, net.n_regions
+        self._buffers = [[[deque() for _ in range(G)] for _ in range(D)] for _ in range(O)]
+        self._carry = np.zeros((O, D, G))
+        self._by_step: dict[int, list[Trip]] = {}
+        for tr in scn.trips:
+            self._by_step.setdefault(tr.step, []).append(tr)
+        self.vehicles: dict[str, _Veh] = {}
+        self._edges_from = [np.nonzero(net.edges[:, 0] == r)[0] for r in range(R)]
+        self._chargers_held = np.zeros(R, dtype=int)  # chargers held for EVs on their way
+        self._queue_held = np.zeros(R, dtype=int)
+        self._on_chargers: list[set] = [set() for _ in range(R)]
+        self._queued: list[deque] = [deque() for _ in range(R)]
+        self._release_budget = np.zeros(R)
+        self._leaving: set[str] = set()  # EVs whose charge is over, still in their parking place
+        self._live: set[str] = set()  # pending, network, queue, charging
+        self._paths: dict = {}
+        self._teleporting: set[str] = set()  # driving, but off SUMO's streets while SUMO moves them out of a jam
+        self._edge_of = {(int(a), int(b)): e for e, (a, b) in enumerate(net.edges)}
+        self._boundary_of = {b: self._edge_of[rj] for rj, streets in scn.boundary_edges.items() for b in streets}
+        self._budget = np.full(len(net.edges), np.inf)
+        self._gate_carry = np.zeros(len(net.edges))
+        self._gated: list[deque] = [deque() for _ in range(len(net.edges))]  # vehicles held at each edge's gates
+        self._gate_of: dict[str, int] = {}
+        # per step, for the calibration: vehicles leaving each region (over a boundary, to a
+        # station, at their destination), crossing each directed region edge, and the street
+        # distance driven inside each region by vehicles that have left it
+        self.outflow: list[np.ndarray] = []
+        self.transfers: list[np.ndarray] = []
+        self.region_km = np.zeros(R)
+        self.region_visits = np.zeros(R)
+        self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0, "stops_skipped_by_teleport": 0,
+                       "teleports": 0, "gate_errors": 0}
+        cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
+               "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
+               "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
+        libsumo.start(cmd)
+        _open[0] = True
+
+    # -- life cycle ---------------------------------------------------------
+
+    def close(self) -> None:
+        if _open[0]:
+            self.ts.close()
+            _open[0] = False
+
+    def __enter__(self) -> "SumoPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def default(self) -> PlantCommand:
+        return self._default
+
+    @property
+    def sim_time_s(self) -> float:
+        return float(self.ts.simulation.getTime())
+
+    # -- one step -----------------------------------------------------------
+
+    def step(self, command: PlantCommand | None = None) -> StepRecord:
+        net, s = self.net, self.state
+        k = s.step
+        cmd = self._default
+        if command is not None:
+            validate_command(net, command)
+            cmd = clamped_command(net, command)
+        self._cmd = cmd
+        tally = dict(demand=0, admitted=0, exited=0, transferred=0, connected=0, released=0, turned_back=0)
+        self._tally = tally
+        self._exits = np.zeros(len(net.destinations))
+        self._out = np.zeros(net.n_regions)
+        self._cross = np.zeros(len(net.edges))
+
+        for tr in self._by_step.get(k, ()):
+            self.vehicles[tr.vid] = _Veh(tr, tr.group)
+            self._buffers[tr.origin][tr.dest][tr.group].append(tr)
+            tally["demand"] += 1
+        self._admit(cmd, k)
+        self._budget = self._budgets(cmd)
+        self._open_gates()
+        for r in range(net.n_regions):
+            self._release_budget[r] = sum(
+                cmd.queue_release[r, self.vehicles[v].trip.dest, self.vehicles[v].group] for v in self._queued[r])
+        end = (k + 1) * self._ts
+        while self.sim_time_s < end - 1e-9:
+            # before the second, so that a release takes effect in it and the step ends with
+            # SUMO and the book agreeing on who is parked
+            self._release_queues()
+            self.ts.simulationStep()
+            self._events()
+        self.outflow.append(self._out)
+        self.transfers.append(self._cross)
+        self.state = self._measure(k + 1, tally)
+        rel_err = self._check()
+        return StepRecord(
+            step=k,
+            demand=float(tally["demand"]),
+            admitted=float(tally["admitted"]),
+            exited=float(tally["exited"]),
+            transferred=float(tally["transferred"]),
+            connected=float(tally["connected"]),
+            released=float(tally["released"]),
+            turned_back=float(tally["turned_back"]),
+            held_release=0.0,
+            boundary_limited=0,
+            metered=float(len(self._gate_of)),
+            **state_fields(net, self.state),
+            conservation_rel_error=rel_err,
+            exits_by_destination=self._exits.copy(),
+        )
+
+    def _admit(self, cmd: PlantCommand, k: int) -> None:
+        now = self.sim_time_s
+        for o, per_d in enumerate(self._buffers):
+            for d, per_g in enumerate(per_d):
+                for g, buf in enumerate(per_g):
+                    if not buf:
+                        self._carry[o, d, g] = 0.0
+                        continue
+                    want = cmd.admission[o, d, g] * len(buf) + self._carry[o, d, g]
+                    n = min(len(buf), int(math.floor(want + 1e-9)))
+                    self._carry[o, d, g] = min(max(want - n, 0.0), 1.0)
+                    for _ in range(n):
+                        self._insert(buf.popleft(), now)
+
+    def _insert(self, tr: Trip, now: float) -> None:
+        ts = self.ts
+        route = self._path(tr.from_edge, tr.to_edge)
+        rid = f"r_{tr.vid}"
+        ts.route.add(rid, list(route.edges))
+        ts.vehicle.add(tr.vid, rid, typeID=EV_TYPE if tr.group else CAR_TYPE, depart=f"{max(tr.depart_s, now):.2f}",
+                       departLane="best", departSpeed="max")
+        v = self.vehicles[tr.vid]
+        v.status = PENDING
+        self._live.add(tr.vid)
+
+    # -- what happened during a simulation second ----------------------------
+
+    def _events(self) -> None:
+        ts, tally = self.ts, self._tally
+        for vid in ts.simulation.getDepartedIDList():
+            v = self.vehicles[vid]
+            if v.status != PENDING:  # back on the street after waiting to leave a parking place
+                ts.vehicle.subscribe(vid, (_ROAD, _DISTANCE))
+                continue
+            v.status, v.edge = NETWORK, v.trip.from_edge
+            v.region = self.scn.edge_region[v.edge]
+            v.regions.append(v.region)
+            v.decide, v.admitted_s = True, self.sim_time_s
+            tally["admitted"] += 1
+            ts.vehicle.subscribe(vid, (_ROAD, _DISTANCE))
+        starting = ts.simulation.getStartingTeleportIDList()
+        self._teleporting.update(starting)
+        self.counts["teleports"] += len(starting)
+        for vid in ts.simulation.getEndingTeleportIDList():
+            self._teleporting.discard(vid)
+            self._after_teleport(vid, self.vehicles[vid])
+        for vid in ts.simulation.getArrivedIDList():
+            self._teleporting.discard(vid)
+            v = self.vehicles[vid]
+            if v.group:
+                self.counts["ev_exited_uncharged"] += 1
+            if v.target == "charge" and v.station >= 0:  # arrived without reaching its charger
+                self._chargers_held[v.station] -= 1
+            elif v.target == "queue" and v.station >= 0:
+                self._queue_held[v.station] -= 1
+            self._left(vid, v, arrived=True)
+            v.status, v.exited_s = EXITED, self.sim_time_s
+            self._live.discard(vid)
+            tally["exited"] += 1
+            self._exits[v.trip.dest] += 1
+        for vid in ts.simulation.getParkingStartingVehiclesIDList():
+            self._parked(self.vehicles[vid])
+        for vid in ts.simulation.getParkingEndingVehiclesIDList():
+            if self.vehicles[vid].status == CHARGING:
+                self._leaving.add(vid)
+        # SUMO reports the end of parking when the stop is over, but the EV keeps its place
+        # until it finds a gap to leave by: it is on the charger until then
+        for vid in [vid for vid in self._leaving if not ts.vehicle.isStoppedParking(vid)]:
+            self._leaving.discard(vid)
+            v = self.vehicles[vid]
+            self._on_chargers[v.station].discard(vid)
+            v.status, v.group, v.target, v.decide = NETWORK, 0, "", True
+            v.charge_end_s = self.sim_time_s
+            tally["released"] += 1
+        roads = ts.vehicle.getAllSubscriptionResults()
+        for vid, res in roads.items():
+            v = self.vehicles[vid]
+            if v.status != NETWORK:
+                continue
+            road = res.get(_ROAD, "")
+            v.last_odo = res.get(_DISTANCE, v.last_odo)
+            if not road or road[0] == ":":
+                continue
+            if road != v.edge:
+                v.edge = road
+                r = self.scn.edge_region[road]
+                if r != v.region:
+                    self._left(vid, v)
+                    e = self._edge_of.get((v.region, r))
+                    if e is not None:  # else a teleport jumped over a region
+                        self._cross[e] += 1
+                    v.region = r
+                    v.regions.append(r)
+                    tally["transferred"] += 1
+                    # a vehicle keeps its way until it reaches the region it was sent to: the
+                    # street path to a boundary or a station may cross a corner of another one,
+                    # and deciding again there would send it back and forth
+                    if v.target == "" or (v.target == "edge" and r == v.goal):
+                        v.decide = True
+            if v.decide and road != v.wait_edge:
+                self._decide(vid, v)
+            e = self._boundary_of.get(road)
+            if e is not None and self._cross[e] >= self._budget[e] and vid not in self._gate_of:
+                self._close_gate(vid, road, e)
+
+    # -- perimeter metering: a gate at the end of each boundary street ------------
+
+    def _budgets(self, cmd: PlantCommand) -> np.ndarray:
+        """(E,) vehicles that may cross each directed region edge this step; inf where nothing is metered.
+
+        A command meters a layer by sending less than its whole sending flow (shares summing
+        to less than 1). Over a boundary of a metered region it lets through what the plant
+        would: the shares of the sending flow `S_rdl` at the measured state, the model's
+        MFD being the network file's (calibrated) one.
+        """
+        net = self.net
+        S = sending_flow(net, self.state.n)
+        held = (outflow_share_sum(net, cmd) < 1.0 - 1e-6) & (S > 0)
+        metered = held.any(axis=(1, 2))
+        want = (cmd.route * S[net.edges[:, 0]]).sum(axis=(1, 2)) + self._gate_carry
+        budget = np.floor(want + 1e-9)
+        self._gate_carry = np.where(metered[net.edges[:, 0]], np.clip(want - budget, 0.0, 1.0), 0.0)
+        return np.where(metered[net.edges[:, 0]], budget, np.inf)
+
+    def _open_gates(self) -> None:
+        """At a step's start: let through, front first, as many gated vehicles as each edge's new budget."""
+        for e, queue in enumerate(self._gated):
+            n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
+            for _ in range(n):
+                vid = queue.popleft()
+                del self._gate_of[vid]
+                if self.vehicles[vid].status != NETWORK:
+                    continue
+                try:
+                    if self.ts.vehicle.isStopped(vid):
+                        self.ts.vehicle.resume(vid)
+                    else:  # still on its way to the gate
+                        self.ts.vehicle.replaceStop(vid, 0, "")
+                except self.ts.TraCIException:
+                    self.counts["gate_errors"] += 1
+
+    def _close_gate(self, vid: str, road: str, e: int) -> None:
+        lane = self.ts.vehicle.getLaneIndex(vid)
+        try:
+            self.ts.vehicle.setStop(vid, road, pos=self.scn.edge_length[road] - 1.0, laneIndex=lane,
+                                    duration=QUEUE_PARK_S)
+        except self.ts.TraCIException:  # too close to stop: it crosses, over the budget
+            return
+        self._gate_of[vid] = e
+        self._gated[e].append(vid)
+
+    def _after_teleport(self, vid: str, v: _Veh) -> None:
+        """A teleport (SUMO's way out of a jam) skips the stops it jumps over: free what was held."""
+        if v.target in ("charge", "queue") and not self.ts.vehicle.getStops(vid):
+            held = self._chargers_held if v.target == "charge" else self._queue_held
+            held[v.station] -= 1
+            v.target, v.station, v.decide, v.wait_edge = "", -1, True, ""
+            self.counts["stops_skipped_by_teleport"] += 1
+
+    def _left(self, vid: str, v: _Veh, arrived: bool = False) -> None:
+        """`v` leaves its region (over a boundary, into a station, at its destination): count it and its distance."""
+        # an arrived vehicle is gone from SUMO: its odometer as of the second before
+        odo = v.last_odo if arrived else self.ts.vehicle.getDistance(vid)
+        self._out[v.region] += 1
+        self.region_km[v.region] += (odo - v.odo) / 1000.0
+        self.region_visits[v.region] += 1
+        v.odo = odo
+
+    def _parked(self, v: _Veh) -> None:
+        r = v.station
+        if v.status == NETWORK and not v.queued_s:  # from the queue it moves along the station's street
+            self._left(v.trip.vid, v)
+        if v.target == "charge":
+            self._chargers_held[r] -= 1
+            self._on_chargers[r].add(v.trip.vid)
+            v.status, v.charged_at, v.charge_start_s = CHARGING, r, self.sim_time_s
+            v.release_s = self.sim_time_s + self.net.charging_steps[v.group] * self._ts
+            self._tally["connected"] += 1
+            self.state.connected += 1
+        elif v.target == "queue":
+            self._queue_held[r] -= 1
+            self._queued[r].append(v.trip.vid)
+            v.status, v.queued_s = QUEUE, self.sim_time_s
+
+    def _release_queues(self) -> None:
+        for r, q in enumerate(self._queued):
+            while q and self._free_chargers(r) > 0 and self._release_budget[r] >= 1.0 - 1e-9:
+                vid = q.popleft()
+                v = self.vehicles[vid]
+                self._release_budget[r] -= 1.0
+                self.ts.vehicle.setParkingAreaStop(vid, self.scn.charger_id(r),
+                                                   duration=self.net.charging_steps[v.group] * self._ts)
+                self.ts.vehicle.resume(vid)
+                v.status, v.target = NETWORK, "charge"
+                self._chargers_held[r] += 1
+
+    def _free_chargers(self, r: int) -> int:
+        return int(round(self.net.chargers[r])) - len(self._on_chargers[r]) - int(self._chargers_held[r])
+
+    # -- where a vehicle goes when it enters a region -------------------------
+
+    def _decide(self, vid: str, v: _Veh) -> None:
+        net, cmd, r, d, g = self.net, self._cmd, v.region, v.trip.dest, v.group
+        edges = self._edges_from[r]
+        w_edge = cmd.route[edges, d, g]
+        w_charge = cmd.charge[r, d, g] if g else 0.0
+        w_exit = cmd.exit[d] if (g == 0 and r == net.destinations[d]) else 0.0
+        if w_edge.sum() + w_charge + w_exit <= 1e-12:  # a fully metered layer: its default shares
+            dflt = self._default
+            w_edge = dflt.route[edges, d, g]
+            w_charge = dflt.charge[r, d, g] if g else 0.0
+            w_exit = dflt.exit[d] if (g == 0 and r == net.destinations[d]) else 0.0
+        weights = np.concatenate([w_edge, [w_charge, w_exit]])
+        choice = self._draw(weights)
+        ok = False
+        if choice == len(edges):
+            ok = self._to_station(vid, v)
+            if not ok:
+                self._tally["turned_back"] += 1
+                weights[len(edges)] = 0.0
+                if weights.sum() <= 1e-12:  # nowhere planned: any neighbour, then try again there
+                    weights[: len(edges)] = 1.0
+                choice = self._draw(weights)
+        if not ok:
+            if choice == len(edges) + 1:
+                ok = self._route(vid, v, [v.trip.to_edge], "exit")
+            else:
+                j = int(net.edges[edges[choice], 1])
+                ok = self._route(vid, v, self.scn.boundary_edges[(r, j)], "edge")
+                v.goal = j
+        if ok:
+            v.decide, v.wait_edge = False, ""
+        else:  # it cannot turn onto the chosen street from here: try on its next street
+            v.wait_edge, v.target = v.edge, ""
+            self.counts["deferred"] += 1
+
+    def _draw(self, weights: np.ndarray) -> int:
+        p = np.maximum(weights, 0.0)
+        return int(self._rng.choice(len(p), p=p / p.sum()))
+
+    def _route(self, vid: str, v: _Veh, via: list[str], target: str) -> bool:
+        """Route `vid` from its street over the quickest of `via`, then on to its destination street."""
+        find = self._path
+        best = None
+        for b in via:
+            first = find(v.edge, b)
+            if not first.edges:
+                continue
+            rest = find(b, v.trip.to_edge) if b != v.trip.to_edge else first
+            if b != v.trip.to_edge and not rest.edges:
+                continue
+            cost = first.travelTime + (rest.travelTime if b != v.trip.to_edge else 0.0)
+            if best is None or cost < best[0]:
+                edges = list(first.edges) + (list(rest.edges[1:]) if b != v.trip.to_edge else [])
+                best = (cost, edges)
+        if best is None:
+            self.counts["route_errors"] += 1
+            return False
+        try:
+            self.ts.vehicle.setRoute(vid, best[1])
+        except self.ts.TraCIException:
+            self.counts["route_errors"] += 1
+            return False
+        v.target, v.station = target, -1
+        return True
+
+    def _path(self, a: str, b: str):
+        """SUMO's fastest street path from `a` to `b`, remembered.
+
+        Without SUMO's rerouting device its router weighs streets by their free-flow
+        travel time, so a path never changes during a run: one search per pair of streets.
+        """
+        key = (a, b)
+        got = self._paths.get(key)
+        if got is None:
+            got = self._paths[key] = self.ts.simulation.findRoute(a, b)
+        return got
+
+    def _to_station(self, vid: str, v: _Veh) -> bool:
+        """Send an EV to its region's station: a charger held for it, else a queue place; False if neither."""
+        r, d, g = v.region, v.trip.dest, v.group
+        station_edge = self.scn.station_edge[r]
+        if self._free_chargers(r) > 0 and self._rng.random() < self._cmd.connect[r, d, g]:
+            target, place, duration = "charge", self.scn.charger_id(r), self.net.charging_steps[g] * self._ts
+        elif len(self._queued[r]) + self._queue_held[r] < int(round(self.net.queue[r])):
+            target, place, duration = "queue", self.scn.queue_id(r), QUEUE_PARK_S
+        else:
+            return False
+        if not self._route(vid, v, [station_edge], target):
+            return False
+        try:
+            self.ts.vehicle.setParkingAreaStop(vid, place, duration=duration)
+        except self.ts.TraCIException:  # too close to stop: it is turned back
+            v.target = ""
+            return False
+        v.target, v.station = target, r
+        if target == "charge":
+            self._chargers_held[r] += 1
+        else:
+            self._queue_held[r] += 1
+        return True
+
+    # -- the measured state ---------------------------------------------------
+
+    def _measure(self, step: int, tally: dict) -> PlantState:
+        net, old = self.net, self.state
+        new = empty_state(net)
+        new.step = step
+        S = new.release.shape[-1]
+        for o, per_d in enumerate(self._buffers):
+            for d, per_g in enumerate(per_d):
+                for g, buf in enumerate(per_g):
+                    new.buffer[o, d, g] = len(buf)
+        for vid in self._live:
+            v = self.vehicles[vid]
+            tr = v.trip
+            if v.status == PENDING:
+                new.buffer[tr.origin, tr.dest, tr.group] += 1
+            elif v.status == NETWORK:
+                new.n[v.region, tr.dest, v.group] += 1
+            elif v.status == QUEUE:
+                new.queue[v.station, tr.dest, v.group] += 1
+            elif v.status == CHARGING:
+                slot = int(math.floor(v.release_s / self._ts + 1e-9)) - step
+                new.release[v.station, tr.dest, v.group, min(max(slot, 0), S - 1)] += 1
+        new.requested = old.requested + tally["demand"]
+        new.exited = old.exited + tally["exited"]
+        new.ev_requested = old.ev_requested + sum(1 for tr in self._by_step.get(step - 1, ()) if tr.group)
+        new.connected = old.connected
+        return new
+
+    def _check(self) -> float:
+        """Every vehicle counted once: requested = buffers + network + queues + chargers + exited."""
+        st = self.state
+        present = st.vehicles_present() + st.exited
+        if abs(present - st.requested) > 0.5:
+            raise InvariantViolation(f"step {st.step - 1}: vehicles not conserved: requested {st.requested:g}, "
+                                     f"present + exited {present:g}")
+        bridge = {vid for vid in self._live if self.vehicles[vid].status != PENDING}
+        on_streets = set(self.ts.vehicle.getIDList())
+        if on_streets - bridge:
+            raise InvariantViolation(f"step {st.step - 1}: SUMO has vehicles the bridge does not count in the "
+                                     f"network, queues or chargers: {sorted(on_streets - bridge)[:5]}")
+        for vid in bridge - on_streets - self._teleporting:
+            # a vehicle leaving a parking place onto a full street is off the streets until a
+            # gap opens; it has left the station, so the bridge counts it in the network
+            if self.vehicles[vid].status != NETWORK or self.ts.vehicle.getRoadID(vid) != "":
+                raise InvariantViolation(f"step {st.step - 1}: vehicle {vid} ({self.vehicles[vid].status}) is "
+                                         "not in SUMO's network")
+        return abs(present - st.requested) / max(1.0, st.requested)
