@@ -209,7 +209,13 @@ def test_a_slow_solve_does_not_starve_the_executor(ros, tmp_path, monkeypatch, r
     elapsed = time.monotonic() - t0
     assert elapsed >= 0.3 * N
     gaps = np.diff(ticks)
-    assert gaps.max() < 0.2  # never blocked for a solve's length
+    # an executor blocked by the solves would miss its timer for at least a
+    # solve's length (0.3 s) at each of the N solves; on a loaded machine the
+    # process itself is sometimes descheduled for a while (0.28 s seen), but
+    # not at every solve
+    long_gaps = int((gaps >= 0.3).sum())
+    assert long_gaps <= N // 4, (long_gaps, np.sort(gaps)[-N:])
+    assert np.median(gaps) < 0.05
     assert dict(sim.session.sources) == {"fresh": N} and sim.timeouts == 0
     assert_records_equal(sim.session.records, reference.records, atol=1e-9)
 
