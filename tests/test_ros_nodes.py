@@ -37,13 +37,6 @@ H, N = 5, 8
 SPIN_LIMIT_S = 60.0
 
 
-@pytest.fixture
-def ros():
-    h = RosHarness()
-    yield h
-    h.close()
-
-
 def _suite(ros, tmp_path, record=True, sim_params=None, coord_params=None):
     rec = ros.add(RecorderNode(context=ros.context, bag_path=str(tmp_path / "bag"))) if record else None
     coord = ros.add(CoordinatorNode(context=ros.context, horizon=H, **command_gate(record), **(coord_params or {})))

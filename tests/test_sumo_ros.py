@@ -13,18 +13,11 @@ from mfd_sim.runner import run  # noqa: E402
 from mfd_sim.simulator_node import SimulatorNode  # noqa: E402
 from mfd_sim.sumo.bridge import SumoPlant  # noqa: E402
 from mfd_sim.sumo.scenario import GridLayout, build_scenario  # noqa: E402
-from ros_harness import RosHarness, assert_records_equal  # noqa: E402
+from ros_harness import assert_records_equal  # noqa: E402
 from sumo_cases import small_net, small_net_dict  # noqa: E402
 
 pytestmark = pytest.mark.ros
 H = 5
-
-
-@pytest.fixture
-def ros():
-    h = RosHarness()
-    yield h
-    h.close()
 
 
 def test_lockstep_on_sumo_equals_the_ros_free_closed_loop_on_sumo(ros, tmp_path):
