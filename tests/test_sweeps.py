@@ -91,13 +91,15 @@ def die_on_sp_1(net, spec, report=None):
     return runs.safe_execute(net, spec, report)
 
 
-@pytest.mark.parametrize("executor", ["local", "dask"])
-def test_a_run_whose_worker_dies_is_reported_and_the_rest_complete(config, executor):
+# one worker: the runs after the one that kills it must not be lost with it
+# (a Dask worker may hold more tasks than it runs)
+@pytest.mark.parametrize("executor,jobs", [("local", 2), ("dask", 1), ("dask", 2)])
+def test_a_run_whose_worker_dies_is_reported_and_the_rest_complete(config, executor, jobs):
     net = network_from_dict(tiny_dict())
     unc = Uncertainty(demand_noise="poisson")
     specs = [RunSpec("heavy", st, horizon=6, seed=11, replication=k, uncertainty=unc)
-             for st, k in (("proposed", 0), ("sp", 0), ("sp", 1))]
-    outs = runs.run_all(net, specs, jobs=2, progress=False, executor=executor, execute=die_on_sp_1)
+             for st, k in (("proposed", 0), ("sp", 1), ("sp", 0), ("proposed", 1))]
+    outs = runs.run_all(net, specs, jobs=jobs, progress=False, executor=executor, execute=die_on_sp_1)
     assert [o.spec.key for o in outs] == [s.key for s in specs]
     failed = [o.spec.key for o in outs if o.error]
     assert failed == ["heavy__sp__r1"], [o.error for o in outs]

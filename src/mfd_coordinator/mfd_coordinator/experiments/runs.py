@@ -399,35 +399,47 @@ def _run_in_processes(net: Network, specs: list[RunSpec], jobs: int, board: Prog
     return lost
 
 
-def _run_on_dask(net: Network, specs: list[RunSpec], jobs: int, scheduler: str | None, execute, done) -> None:
-    """Every spec as a task of a Dask cluster: `scheduler`'s, or a LocalCluster of `jobs` worker processes."""
+def _run_on_dask(net: Network, specs: list[RunSpec], jobs: int, scheduler: str | None, execute, done) -> list[RunSpec]:
+    """Every spec as a task of a Dask cluster: `scheduler`'s, or a LocalCluster of `jobs` worker processes.
+
+    Returns the specs lost with a worker that died (KilledWorker): a dying
+    worker takes every task it held, not only the one that killed it.
+    """
     import uuid
 
     import dask
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, KilledWorker, LocalCluster, as_completed
 
-    # a run whose worker dies is reported in its row, not retried on another
-    # worker that the same run would kill too
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+    lost = []
+    # allowed-failures 0: a run whose worker dies is not retried on another worker
+    # that the same run would kill too; worker-saturation 1.0: a worker of the
+    # cluster started here holds only the task it runs, so a death loses no other
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": 1.0}):
         cluster = None
         if scheduler is None:
             cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(scheduler or cluster)
         try:
-            shared = client.scatter(net, broadcast=True)
             batch = uuid.uuid4().hex[:8]  # task keys unique on a long-lived cluster
-            futures = {client.submit(execute, shared, s, key=f"mfd-run-{batch}-{s.key}", pure=False): s for s in specs}
+            # the network (a few kB) goes with each task, not scattered: scattered
+            # data held by one worker dies with it and cancels every run needing it
+            futures = {client.submit(execute, net, s, key=f"mfd-run-{batch}-{s.key}", pure=False): s for s in specs}
             for fut in as_completed(futures):
                 spec = futures[fut]
                 try:
                     out = fut.result()
-                except Exception as err:  # noqa: BLE001 -- e.g. KilledWorker: the run is reported, the rest go on
+                except KilledWorker:
+                    lost.append(spec)
+                    continue
+                except Exception as err:  # noqa: BLE001 -- the run is reported, the rest go on
                     out = failed_output(spec, err, traceback.format_exc())
                 done(out)
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
+    return lost
 
 
 def run_all(
@@ -466,7 +478,12 @@ def run_all(
     try:
         execute = execute or safe_execute
         if executor == "dask":
-            _run_on_dask(net, specs, jobs, scheduler, execute, done)
+            lost = _run_on_dask(net, specs, jobs, scheduler, execute, done)
+            # a dead worker's runs again one at a time, so only a run that kills
+            # its worker when it runs alone is reported failed
+            for spec in lost:
+                if _run_on_dask(net, [spec], 1, scheduler, execute, done):
+                    done(failed_output(spec, RuntimeError("its Dask worker died (run alone, it died again)")))
         elif jobs <= 1 or len(specs) <= 1:
             for spec in specs:
                 report = lambda ev, _s=spec, **d: board.handle(_s.key, _s.label, ev, d)  # noqa: E731
