@@ -254,10 +254,20 @@ def run_closed_loop(
     return result_of(run(plant, controller(coord, scenario, observe), max_steps, on_step), coord)
 
 
+# An open-loop plan is one large solve with no sampling interval to meet and no
+# re-solve to warm-start: HiGHS's interior point without crossover. Measured on the
+# default case at H = 180 (251k variables): light / proposed 57 iterations in 366 s,
+# while the dual simplex had not finished after 55 CPU-minutes.
+OPEN_LOOP_SOLVER = SolverSettings(route="highs-ipm", crossover="off", time_limit_s=4 * 3600.0)
+
+
 def open_loop_coordinator(net: Network, strategy: str, horizon: int | None, solver: SolverSettings | None):
-    """One solve over `horizon` steps (default: the run length), the demand known, hard EV fulfilment."""
+    """One solve over `horizon` steps (default: the run length), the demand known, hard EV fulfilment.
+
+    `solver` None: `OPEN_LOOP_SOLVER`.
+    """
     problem = ProblemSettings(horizon=horizon or net.max_steps, strategy=strategy, fulfilment="hard")
-    return Coordinator(net, problem, solver, control_period=None)
+    return Coordinator(net, problem, solver or OPEN_LOOP_SOLVER, control_period=None)
 
 
 def run_open_loop(

@@ -25,6 +25,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from mfd_coordinator.coordinator import OPEN_LOOP_SOLVER
 from mfd_coordinator.experiments import figures as figs
 from mfd_coordinator.experiments.outputs import (
     CONFIG_COPY,
@@ -50,7 +51,7 @@ from mfd_coordinator.experiments.runs import EXECUTORS, MODES, RunOutput, RunSpe
 from mfd_coordinator.experiments.summary import write_summary
 from mfd_coordinator.lp.plan import EXECUTIONS
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
-from mfd_coordinator.lp.solvers import ROUTES
+from mfd_coordinator.lp.solvers import CROSSOVER, ROUTES, SolverSettings
 from mfd_sim.network import ConfigError, load_network, packaged_config
 from mfd_sim.uncertainty import DEMAND_NOISES, Uncertainty
 
@@ -142,10 +143,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="mpc with M > 1: a held plan's later steps as shares of the sending flow at the state the "
                     "plan predicted (predicted, default) or at the measured state (measured: the planned vehicles, "
                     "min(plan, what is there))")
-    ap.add_argument("--solver", choices=ROUTES, default="highs", metavar="ROUTE",
-                    help=f"solver route, one of {', '.join(ROUTES)} (default: highs)")
+    ap.add_argument("--solver", choices=ROUTES, metavar="ROUTE",
+                    help=f"solver route, one of {', '.join(ROUTES)} (default: highs; open loop: "
+                    f"{OPEN_LOOP_SOLVER.route})")
+    ap.add_argument("--crossover", choices=CROSSOVER,
+                    help="interior point's crossover to a basic solution, for cold solves (default: choose; open "
+                    f"loop: {OPEN_LOOP_SOLVER.crossover})")
     ap.add_argument("--time-limit", type=_positive_float, metavar="S",
-                    help="time limit per solve in seconds (default: the solver settings' default)")
+                    help="time limit per solve in seconds (default: the solver settings' default, "
+                    f"{SolverSettings.time_limit_s:g}; open loop: {OPEN_LOOP_SOLVER.time_limit_s:g})")
     ap.add_argument("--warm-iterations", type=_positive_int, metavar="N",
                     help="route highs: dual simplex iterations of a warm start before the interior point takes over "
                     "(default: the solver settings' default, 5000)")
@@ -247,11 +253,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mfd-experiment: {err}", file=sys.stderr)
         return 2
     seed_everything(args.seed)
-    horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if args.mode.startswith("mpc") else None)
+    rolling = args.mode.startswith("mpc")
+    horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if rolling else None)
+    # an open-loop plan is one solve with no real time to meet (coordinator.OPEN_LOOP_SOLVER)
+    default_solver = SolverSettings() if rolling else OPEN_LOOP_SOLVER
+    args.solver = args.solver or default_solver.route
+    args.crossover = args.crossover or default_solver.crossover
+    if args.time_limit is None and not rolling:
+        args.time_limit = OPEN_LOOP_SOLVER.time_limit_s
     reps = [None] if args.replications == 1 else list(range(args.replications))
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps,
-                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep, uncertainty)
+                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep, uncertainty,
+                args.crossover)
         for sc in scenarios
         for st in args.strategies
         for rep in reps
@@ -277,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
             "fine_steps": args.fine_steps,
             "coarse_step": args.coarse_step,
             "solver": args.solver,
+            "crossover": args.crossover,
             "time_limit_s": args.time_limit,
             "warm_iteration_limit": args.warm_iterations,
             "jobs": jobs,

@@ -55,6 +55,7 @@ class RunSpec:
     # a sweep of several replications numbers them (0, 1, ...); None: the one run of its kind
     replication: int | None = None
     uncertainty: Uncertainty = field(default_factory=Uncertainty)  # mfd_sim.uncertainty; off by default
+    crossover: str = "choose"  # SolverSettings.crossover
 
     @property
     def key(self) -> str:
@@ -93,7 +94,7 @@ def step_limit(net: Network, spec: RunSpec) -> int:
 
 
 def _solver_settings(spec: RunSpec) -> SolverSettings:
-    kw = {"route": spec.solver}
+    kw = {"route": spec.solver, "crossover": spec.crossover}
     if spec.time_limit_s is not None:
         kw["time_limit_s"] = spec.time_limit_s
     if spec.warm_iteration_limit is not None:

@@ -40,6 +40,7 @@ from mfd_coordinator.lp.problem import CoordinatorProblem, LPParameters
 IPM = "ipx"  # HiGHS's interior point, named explicitly
 ITERATION_LIMIT = "warm start iteration limit"
 MAX_ITERATIONS = 2**31 - 1  # HiGHS's default: no limit
+CROSSOVER = ("choose", "on", "off")
 EDGE_WEIGHTS = {"choose": -1, "dantzig": 0, "devex": 1, "steepest-edge": 2}  # HiGHS's option values
 ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "cvxpy-clarabel", "cvxpy-highs")
 # What solver trouble raises: the solvers' own errors (HiGHS and Clarabel raise
@@ -65,6 +66,10 @@ class SolverSettings:
     # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
     # here), "devex" or "dantzig"
     dual_edge_weight: str = "choose"
+    # the interior point's crossover to a basic solution, for solves that need no
+    # basis after them (route highs-ipm; the warm route's own always runs it):
+    # "choose" (only when IPX stops imprecise), "on" or "off"
+    crossover: str = "choose"
     threads: int = 1
 
     def __post_init__(self):
@@ -72,6 +77,8 @@ class SolverSettings:
             raise ValueError(f"route: unknown solver route {self.route!r} (one of {', '.join(ROUTES)})")
         if not self.time_limit_s > 0:
             raise ValueError(f"time_limit_s: must be positive, got {self.time_limit_s!r}")
+        if self.crossover not in CROSSOVER:
+            raise ValueError(f"crossover: {self.crossover!r} (one of {', '.join(CROSSOVER)})")
         if self.dual_edge_weight not in EDGE_WEIGHTS:
             raise ValueError(f"dual_edge_weight: {self.dual_edge_weight!r} (one of {', '.join(EDGE_WEIGHTS)})")
         limit = self.warm_iteration_limit
@@ -268,7 +275,7 @@ class LPSolver:
             # "choose": no crossover when the interior point is accurate (the fast
             # case); crossover when IPX stops imprecise (seen on tiny, degenerate LPs)
             # (and a basis for warm starts when asked for one)
-            h.setOptionValue("run_crossover", "on" if seed_warm or warm else "choose")
+            h.setOptionValue("run_crossover", "on" if seed_warm or warm else self.settings.crossover)
             method = "interior point"
         else:
             h.setOptionValue("solver", "simplex")
