@@ -86,6 +86,11 @@ class ProblemSettings:
     # travel to its destination), so postponing anything past the horizon is
     # strictly worse than doing it now. Off only to measure what it does.
     terminal_cost: bool = True
+    # On top of the terminal cost: what the vehicles left at the horizon's end lose
+    # to capacity (`clearance_cuts`): a region sends at most q_c L T_s per step, an
+    # origin admits at most b_max T_s, so the m-th of N vehicles waits at least
+    # m / capacity steps beyond the free-flow bound, (N - c)^2 / (2 capacity) in all.
+    terminal_clearance: bool = False
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -249,6 +254,25 @@ def terminal_costs(net: Network, lay: IndexMap) -> dict[str, np.ndarray]:
     return {"n": layer, "buffer": buffer.reshape(-1), "queue": layer[lay.ev_layers], "released_late": T[rr, dd]}
 
 
+def clearance_cuts(capacity: np.ndarray, free: np.ndarray, top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tangents (slopes, intercepts), each (K, P), from below of f(N) = (N - free)_+^2 / (2 capacity).
+
+    f is the least extra time N vehicles queued at a server of `capacity`
+    vehicles per step spend beyond `free` of them served at once: the m-th
+    leaves no earlier than m / capacity steps on, and sum_m (m / capacity) >=
+    the integral.  A tangent of a convex function lies below it, so the
+    largest of them is still a lower bound; tangents at free + capacity * 2^k
+    up to `top` (the most vehicles there can be) keep K small.
+    """
+    capacity = np.asarray(capacity, dtype=float)
+    span = np.maximum(np.asarray(top, dtype=float) - free, capacity)
+    K = int(np.ceil(np.log2(np.max(span / capacity)))) + 1
+    x = capacity[None, :] * 2.0 ** np.arange(K)[:, None]  # (K, P) tangent points past `free`
+    slopes = x / capacity
+    intercepts = -slopes * free - x**2 / (2 * capacity)  # f(x) + f'(x) (N - free - x), in N
+    return slopes, intercepts
+
+
 def restricted_columns(net: Network, lay: IndexMap, strategy: str) -> tuple[np.ndarray, np.ndarray]:
     """Edge-layer and EV-layer columns a strategy fixes to zero (transfers, charging)."""
     no_edge = np.zeros(lay.E * lay.D * lay.G, dtype=bool)
@@ -400,6 +424,26 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         late = start + taus[None, :] >= settings.horizon  # released at step H or later
         tail = tail + late * term["released_late"][None, :]
         in_system = in_system + term["n"] @ n[H - 1] + term["buffer"] @ buf[H - 1] + term["queue"] @ que[H - 1]
+    if settings.terminal_clearance:
+        # region r: every vehicle in it leaves by its MFD outflow, at most q_c L T_s a
+        # step, after the free-flow crossing the terminal cost already counts;
+        # origin o: its buffer enters at most b_max T_s a step
+        ff_region = net.length_km / (net.v_free * ts)
+        region_cap = net.q_c * L * ts
+        entry_cap = b_ts[net.origins]
+        # beyond the last tangent the bound is looser, still valid: a whole run's entries
+        top_buffer = np.full(O, float(net.max_steps) * entry_cap.max())
+        queues = [
+            (n[H - 1] @ T(lay.layer_region), region_cap, ff_region * region_cap, jam),
+            (buf[H - 1] @ T(lay.buffer_origin), entry_cap, np.zeros(O), top_buffer),
+        ]
+        for total, cap, free, top in queues:
+            slopes, intercepts = clearance_cuts(cap, free, top)
+            z = cp.Variable(total.shape[0])
+            cons.append(z >= 0)
+            cons.append(cp.reshape(z, (1, z.shape[0]), order="C")
+                        >= cp.multiply(slopes, cp.reshape(total, (1, total.shape[0]), order="C")) + intercepts)
+            in_system = in_system + cp.sum(z)
     objective = (
         in_system
         + cp.sum(cp.multiply(tail, conn))
