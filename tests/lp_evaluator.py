@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mfd_coordinator.lp.problem import ProblemSettings, clearance_cuts
+
 
 @dataclass
 class Report:
@@ -110,6 +112,7 @@ def check_plan(
     transfer_cost: float = 0.0,
     held_release_weight: float = 1e6,
     terminal_cost: bool = True,
+    terminal_clearance: tuple[str, ...] = ProblemSettings.terminal_clearance,
     rtol: float = 1e-6,
 ) -> Report:
     """Check an LP solution against MODEL.md; returns a `Report` (see `.failures`).
@@ -287,6 +290,8 @@ def check_plan(
         for l in range(1, G):
             late = np.arange(H) + int(net.charging_steps[l]) >= H
             J += float((conn[late, :, :, l - 1] * T[None]).sum())
+    if terminal_clearance:
+        J += clearance_bound(net, params, n[-1], buf[-1], que[-1], conn, strategy, terminal_clearance)
     if strategy == "wdm":
         J += wdm_buffer_weight * float(buf.sum())
     if fulfilment == "penalty":
@@ -297,3 +302,41 @@ def check_plan(
         J += weight * unfulfilled
     rep.objective = J
     return rep
+
+
+def clearance_bound(net, params, n_end, buf_end, que_end, conn, strategy: str, parts) -> float:
+    """The terminal clearance bound of the vehicles left after the horizon's last step (vehicle-steps).
+
+    Regions and buffers: the tangent bound of `problem.clearance_cuts` (checked by
+    hand in its own test). Chargers, counted here step by step: after step H + s,
+    s below the shortest charge, at most the chargers free then can have taken the
+    EVs still waiting; each EV beyond waits that step.
+    """
+    H = conn.shape[0]
+    ts, L = net.ts_h, net.length_km
+    total = 0.0
+    queues = {
+        "regions": (n_end.sum(axis=(1, 2)), net.q_c * L * ts, L / (net.v_free * ts) * net.q_c * L * ts,
+                    net.rho_j * L),
+        "buffers": (buf_end.sum(axis=(1, 2)), net.b_max[net.origins] * ts, np.zeros(len(net.origins)),
+                    np.full(len(net.origins), net.max_steps * (net.b_max[net.origins] * ts).max())),
+    }
+    for N, cap, free, top in (queues[p] for p in parts if p in queues):
+        slopes, intercepts = clearance_cuts(cap, free, top)
+        total += float(np.maximum(0.0, (slopes * N[None, :] + intercepts).max(axis=0)).sum())
+    taus = net.charging_steps[1:]
+    if "chargers" not in parts or taus.size == 0 or taus.min() < 1:
+        return total
+    waiting = n_end[:, :, 1:].sum(axis=(1, 2)) + que_end.sum(axis=(1, 2))  # (R,)
+    waiting[net.origins] += buf_end[:, :, 1:].sum(axis=(1, 2))
+    pools = [[o] for o in net.origins] if strategy == "nc" else [list(range(net.n_regions))]
+    after = np.asarray(params.on_charger_after, float)
+    for s in range(int(taus.min())):
+        # connected in step k for tau steps: on the charger after step H + s iff k + tau - 1 >= H + s
+        busy = after[s].copy()
+        for li, tau in enumerate(taus):
+            late = np.arange(H) + tau - 1 >= H + s
+            busy += conn[late, :, :, li].sum(axis=(0, 2))
+        for pool in pools:
+            total += max(0.0, float(waiting[pool].sum() + busy[pool].sum() - net.chargers[pool].sum()))
+    return total

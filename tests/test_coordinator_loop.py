@@ -97,7 +97,8 @@ def test_open_loop_uncongested_plan_is_reproduced_by_the_plant(strategy):
     assert st.source == "solve" and st.solver_status == "optimal"
     m = res.metrics
     assert m.max_density_veh_km < net.rho_c.min()  # uncongested
-    assert m.vehicles_exited == pytest.approx(m.vehicles_requested, rel=1e-9)  # everybody charged and left
+    # everybody charged and left (the interior point's plan, no crossover, to 1e-6 vehicles)
+    assert m.vehicles_exited == pytest.approx(m.vehicles_requested, abs=1e-6)
     lp_total_veh_h = st.objective * net.ts_h  # vehicle-steps (+ the tiny transfer cost) -> veh*h
     assert m.total_time_spent_veh_h == pytest.approx(lp_total_veh_h, rel=0.01)
 

@@ -26,7 +26,14 @@ from hypothesis import strategies as st
 from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import ZERO_FLOW, PlannedCommands
-from mfd_coordinator.lp.problem import STRATEGIES, LPParameters, ProblemSettings, build_problem
+from mfd_coordinator.lp.problem import (
+    CLEARANCE,
+    STRATEGIES,
+    LPParameters,
+    ProblemSettings,
+    build_problem,
+    clearance_cuts,
+)
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_sim.command import outflow_share_sum, validate_command
 from mfd_sim.model import demand_series, sending_flow, shortest_path_next_hop
@@ -135,6 +142,60 @@ def test_one_region_vehicles_exit_at_the_mfd_rate(route):
     assert res.objective == pytest.approx(6.5984 + 0.1024 * 2 / 3, rel=1e-6)
     np.testing.assert_allclose(res.values["exit"][:, 0], 10 * 0.6 * 0.4 ** np.arange(5), atol=1e-5)
     assert_evaluator_agrees(net, par, res)
+
+
+def test_clearance_cuts_are_tangents_of_the_queue_bound():
+    # capacity 30 a step, 30 served at once, at most 130: tangents at 30 + (30, 60, 120)
+    slopes, intercepts = clearance_cuts(np.array([30.0]), np.array([30.0]), np.array([130.0]))
+    np.testing.assert_allclose(slopes[:, 0], [1, 2, 4])
+    np.testing.assert_allclose(intercepts[:, 0], [-30 - 900 / 60, -60 - 3600 / 60, -120 - 14400 / 60])
+    N = np.linspace(0, 400, 801)
+    bound = np.maximum(0, (slopes * N + intercepts).max(axis=0))
+    exact = np.maximum(0, N - 30) ** 2 / 60
+    assert np.all(bound <= exact + 1e-9)  # a lower bound everywhere,
+    np.testing.assert_allclose(bound[np.isin(N, [60, 90, 150])], [15, 60, 240])  # touching at the tangents
+
+
+@pytest.mark.parametrize("route", ["highs", "highs-ipm", "clarabel"])
+def test_terminal_clearance_prices_a_congested_region_left_at_the_end(route):
+    # One region, T_s = 36 s, 100 vehicles, H = 1. Congested: the MFD lets
+    # (1800 + 18 * 30) * 0.01 - 0.18 * 100 = 5.4 exit, 94.6 are left: J = 94.6 and
+    # the terminal cost 94.6 * 2/3 (free flow: 1/0.6 steps). The region sends at
+    # most q_c L T_s = 18 a step, and 30 leave in the free-flow 5/3 steps: the other
+    # 64.6 wait >= 64.6^2 / 36 = 115.9 vehicle-steps more; the tangent at 72 past
+    # the 30 gives 72 * 64.6 / 18 - 72^2 / 36 = 114.4.
+    net = network_from_dict(single_dict(groups=G0))
+    s = state_with(net, n=np.full((1, 1, 1), 100.0))
+    plain, _, _ = solve(net, s, 1, route=route, terminal_clearance=())
+    res, _, _ = solve(net, s, 1, route=route, terminal_clearance=("regions", "buffers"))
+    assert plain.ok and res.ok
+    assert plain.objective == pytest.approx(94.6 * 5 / 3, rel=1e-6)
+    assert res.objective == pytest.approx(94.6 * 5 / 3 + 114.4, rel=1e-6)
+
+
+# not Clarabel: on this tiny, fully determined LP it reports dual infeasibility
+# (a false certificate: HiGHS and SciPy find the optimum, and Clarabel does too with
+# a held-release weight of 10 instead of 1e6)
+@pytest.mark.parametrize("route", ["highs", "highs-ipm"])
+def test_terminal_clearance_prices_evs_left_waiting_for_a_busy_charger(route):
+    # One region with one charger, busy until its EV leaves in step 3; three EVs
+    # (tau = 4) in the queue; H = 1. Nothing can move: J = 3 queued + 1 charging,
+    # and the terminal cost of each queued EV, its charge and its free-flow exit:
+    # 3 (4 + 5/3) = 17. A charger taken after step 0 is held >= 4 steps, so after
+    # steps 1 .. 4 at most the chargers free then (0, 0, 1, 1) can have taken the
+    # three: 3 + 3 + 2 + 2 = 10 vehicle-steps more.
+    groups = [{"name": "g0", "charging_steps": 0, "share": 0.5}, {"name": "ev", "charging_steps": 4, "share": 0.5}]
+    net = network_from_dict(single_dict(groups=groups, region={"chargers": 1.0}))
+    s = state_with(net, queue=np.array([[[0.0, 3.0]]]))
+    s.release[0, 0, 1, 3] = 1.0
+    s.ev_requested += 1.0
+    s.connected += 1.0
+    plain, par, _ = solve(net, s, 1, route=route, terminal_clearance=())
+    res, _, _ = solve(net, s, 1, route=route, terminal_clearance=("chargers",))
+    np.testing.assert_allclose(par.on_charger_after, [[1.0], [1.0], [0.0], [0.0]])
+    assert plain.ok and res.ok
+    assert plain.objective == pytest.approx(4 + 17, rel=1e-6)
+    assert res.objective == pytest.approx(4 + 17 + 10, rel=1e-6)
 
 
 @pytest.mark.parametrize("route", ROUTES)
@@ -573,11 +634,11 @@ _RANDOM_NETS = {
 _RANDOM_CACHE: dict = {}
 
 
-def _random_problem(name, strategy, H):
-    key = (name, strategy, H)
+def _random_problem(name, strategy, H, clearance):
+    key = (name, strategy, H, clearance)
     if key not in _RANDOM_CACHE:
         net = _RANDOM_NETS[name]()
-        cpb = build_problem(net, ProblemSettings(horizon=H, strategy=strategy))
+        cpb = build_problem(net, ProblemSettings(horizon=H, strategy=strategy, terminal_clearance=clearance))
         _RANDOM_CACHE[key] = (net, cpb, LPSolver(cpb, SolverSettings()))
     return _RANDOM_CACHE[key]
 
@@ -588,13 +649,14 @@ def _random_problem(name, strategy, H):
     strategy=st.sampled_from(STRATEGIES),
     seed=st.integers(0, 2**31 - 1),
     fill=st.floats(0.0, 1.0),
+    clearance=st.sampled_from([ProblemSettings.terminal_clearance, CLEARANCE]),
 )
-def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, strategy, seed, fill):
+def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, strategy, seed, fill, clearance):
     # any state the plant can be in (up to jam density, full queues and chargers,
     # releases due) gives a feasible penalty LP whose plan passes the evaluator
     # and turns into valid commands
     H = 4
-    net, cpb, lp = _random_problem(name, strategy, H)
+    net, cpb, lp = _random_problem(name, strategy, H, clearance)
     rng = np.random.default_rng(seed)
     s = empty_state(net)
     jam = net.rho_j * net.length_km
@@ -615,7 +677,7 @@ def test_random_plant_states_give_feasible_plans_that_pass_the_evaluator(name, s
     par = lp_parameters(net, cpb.layout, s, forecast, H)
     res = lp.solve(par)
     assert res.ok, res.status
-    rep = check_plan(net, par, res.values, strategy=strategy, transfer_cost=1e-3)
+    rep = check_plan(net, par, res.values, strategy=strategy, transfer_cost=1e-3, terminal_clearance=clearance)
     assert not rep.failures, str(rep)
     assert rep.objective == pytest.approx(res.objective, rel=1e-6, abs=1e-6)
     for c in plan_commands(net, cpb.layout, res.values, par, admit_all=strategy == "wdm"):
@@ -703,3 +765,11 @@ def test_a_held_step_cuts_admissions_unless_the_strategy_admits_all():
         cmd = cmds.command(1, state)
         np.testing.assert_allclose(cmd.admission[0, 0, 0], share, rtol=1e-12)
         np.testing.assert_allclose(cmd.route[e12, 0, 0], 1.0)
+
+
+def test_terminal_clearance_is_a_selection_of_named_parts():
+    assert ProblemSettings(terminal_clearance=("chargers", "regions")).terminal_clearance == ("regions", "chargers")
+    assert ProblemSettings(terminal_clearance=[]).terminal_clearance == ()
+    for bad in ("chargers", ("queues",)):  # a bare string is not a selection
+        with pytest.raises(ValueError, match="terminal_clearance"):
+            ProblemSettings(terminal_clearance=bad)

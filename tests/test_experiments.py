@@ -284,6 +284,10 @@ def test_open_loop_mode(config, tmp_path):
     net = network_from_dict(tiny_dict())
     assert row["mode"] == "open-loop" and row["horizon"] == net.max_steps and row["solves"] == 1
     assert row["solver_failures"] == 0 and row["all_exited"] is True
+    # one solve with no real time to meet: the interior point, no crossover, a long limit
+    assert row["solver"] == "highs-ipm"
+    options = json.loads((out / "run_info.json").read_text())["options"]
+    assert (options["crossover"], options["time_limit_s"]) == ("off", 4 * 3600.0)
     t = outputs.load_trajectory(out / "runs" / "light__proposed.npz")
     assert t["solved"].sum() == 1 and t["solved"][0]
     assert cli.compare_rows([row], cli.recompute_rows(out)) == []

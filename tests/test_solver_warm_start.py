@@ -85,6 +85,22 @@ def test_a_negative_or_fractional_iteration_budget_is_refused():
             SolverSettings(warm_iteration_limit=bad)
     with pytest.raises(ValueError, match="dual_edge_weight"):
         SolverSettings(dual_edge_weight="fastest")
+    with pytest.raises(ValueError, match="crossover"):
+        SolverSettings(crossover="maybe")
+
+
+def test_the_interior_point_without_crossover_finds_the_same_optimum(case):
+    cpb, values = case
+    plain = LPSolver(cpb, SolverSettings(route="highs-ipm", crossover="off"))
+    crossed = LPSolver(cpb, SolverSettings(route="highs-ipm", crossover="on"))
+    for v in values:
+        a, b = plain.solve(v), crossed.solve(v)
+        assert a.ok and b.ok and a.method == "interior point"
+        assert a.objective == pytest.approx(b.objective, rel=1e-6)
+        # crossover's vertex puts the non-basic variables exactly on their bounds;
+        # the interior point's solution only comes close to them
+        exact = [sum(int(np.count_nonzero(x == 0)) for x in r.values.values()) for r in (a, b)]
+        assert exact[0] < exact[1], exact
 
 
 @pytest.mark.parametrize("edge_weight", ["choose", "devex", "dantzig"])

@@ -23,6 +23,10 @@ def lp_parameters(net: Network, lay: IndexMap, state: PlantState, forecast: np.n
     release = np.zeros((H, len(lay.ev_layers)))
     s = min(H, rel.shape[1])
     release[:s] = rel[:, :s].T
+    # after step H + s, EVs in release slots beyond H + s are still charging (slot j: released in step j)
+    S = int(net.charging_steps[1:].min()) if net.n_groups > 1 else 0
+    slots = state.release.sum(axis=(1, 2))  # (R, slots)
+    on_charger_after = np.array([slots[:, H + j + 1:].sum(axis=1) for j in range(S)]).reshape(S, net.n_regions)
     return LPParameters(
         n0=n_rdl,
         buffer0=state.buffer.reshape(-1),
@@ -32,4 +36,5 @@ def lp_parameters(net: Network, lay: IndexMap, state: PlantState, forecast: np.n
         release=release,
         unfulfilled0=max(0.0, state.ev_requested - state.connected),
         send0=sending_flow(net, state.n).reshape(-1),
+        on_charger_after=on_charger_after,
     )

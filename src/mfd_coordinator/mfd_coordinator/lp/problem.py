@@ -37,6 +37,7 @@ from mfd_sim.command import sp_route_shares
 from mfd_sim.model import free_flow_steps
 from mfd_sim.network import Network
 
+CLEARANCE = ("regions", "buffers", "chargers")  # ProblemSettings.terminal_clearance
 STRATEGIES = ("proposed", "wdm", "nc", "sp")
 # The rolling horizon every entry point defaults to (mfd-experiment, the
 # coordinator node, mfd-suite, make run), measured in the README (Performance).
@@ -86,11 +87,18 @@ class ProblemSettings:
     # travel to its destination), so postponing anything past the horizon is
     # strictly worse than doing it now. Off only to measure what it does.
     terminal_cost: bool = True
-    # On top of the terminal cost: what the vehicles left at the horizon's end lose
-    # to capacity (`clearance_cuts`): a region sends at most q_c L T_s per step, an
-    # origin admits at most b_max T_s, so the m-th of N vehicles waits at least
-    # m / capacity steps beyond the free-flow bound, (N - c)^2 / (2 capacity) in all.
-    terminal_clearance: bool = False
+    # On top of the terminal cost, what the vehicles left at the horizon's end lose
+    # to capacity (lower bounds; `build_problem`), any of:
+    # "regions": a region sends at most q_c L T_s a step, so the m-th of its N
+    #   vehicles leaves no earlier than m / capacity steps on (`clearance_cuts`);
+    # "buffers": the same for an origin's buffer at its entry capacity b_max T_s;
+    # "chargers": a charger taken after the horizon is held for the shortest
+    #   charge, so EVs still waiting beyond the chargers free then wait on.
+    # Default "chargers" alone, by measurement (README, "Horizon and quality"): it
+    # lets H = 20 see that short charges first free chargers sooner (nc heavy 22.2
+    # -> 18.5 min per vehicle, 18.2 at H = 40); "regions" and "buffers" made sp
+    # and light nc worse.
+    terminal_clearance: tuple[str, ...] = ("chargers",)
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -103,6 +111,10 @@ class ProblemSettings:
             raise ValueError(f"fine_steps: must be a positive whole number of steps or None, got {self.fine_steps!r}")
         if not isinstance(self.coarse_step, (int, np.integer)) or self.coarse_step < 1:
             raise ValueError(f"coarse_step: must be a positive whole number of steps, got {self.coarse_step!r}")
+        if isinstance(self.terminal_clearance, str) or not set(self.terminal_clearance) <= set(CLEARANCE):
+            raise ValueError(
+                f"terminal_clearance: a selection of {', '.join(CLEARANCE)}, got {self.terminal_clearance!r}")
+        object.__setattr__(self, "terminal_clearance", tuple(c for c in CLEARANCE if c in self.terminal_clearance))
 
     @property
     def stages(self) -> tuple[int, ...]:
@@ -148,6 +160,9 @@ class LPParameters:
     # (M,) what each layer can send in step 0: its sending flow S_rdl at the measured
     # state (`mfd_sim.model.sending_flow`); None: no bound beyond the LP's own
     send0: np.ndarray | None = None
+    # (S, R) EVs connected before step 0 still on a charger after step H + s, s < S
+    # (the shortest charge); for the terminal clearance bound. None: none.
+    on_charger_after: np.ndarray | None = None
 
 
 @dataclass(eq=False)
@@ -167,6 +182,8 @@ class CoordinatorProblem:
             value = getattr(values, name)
             if name == "send0" and value is None:
                 value = self.no_send_bound
+            if name == "on_charger_after" and value is None:
+                value = np.zeros(p.shape)
             if name in ("demand", "release"):  # per step -> per stage
                 value = self.stage_sum @ np.asarray(value, dtype=float)
             p.value = np.asarray(value, dtype=float).reshape(p.shape)
@@ -271,6 +288,28 @@ def clearance_cuts(capacity: np.ndarray, free: np.ndarray, top: np.ndarray) -> t
     slopes = x / capacity
     intercepts = -slopes * free - x**2 / (2 * capacity)  # f(x) + f'(x) (N - free - x), in N
     return slopes, intercepts
+
+
+def charger_pools(net: Network, strategy: str) -> np.ndarray:
+    """(P, R) 0/1: the regions whose chargers an EV waiting in them may use.
+
+    Under nc an EV charges at its origin's station and cannot leave before it
+    has, so each origin is a pool of its own; otherwise an EV may charge in
+    any region, so all chargers are one pool.
+    """
+    R = net.n_regions
+    if strategy == "nc":
+        return np.eye(R)[net.origins]
+    return np.ones((1, R))
+
+
+def _still_charging(stages, taus: np.ndarray, horizon: int, S: int, ev_region: np.ndarray, R: int) -> sp.csr_matrix:
+    """(S * R, K * V): EVs connected in stage k (at its start, the earliest) still on a charger after step H + s."""
+    start = stage_starts(stages)
+    K, V = len(start), len(taus)
+    tail = start[:, None] + taus[None, :] - horizon  # (K, V) steps on the charger from step H on
+    s, k, v = np.nonzero(tail[None, :, :] > np.arange(S)[:, None, None])
+    return sp.csr_matrix((np.ones(len(s)), (s * R + ev_region[v], k * V + v)), shape=(S * R, K * V))
 
 
 def restricted_columns(net: Network, lay: IndexMap, strategy: str) -> tuple[np.ndarray, np.ndarray]:
@@ -424,26 +463,46 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         late = start + taus[None, :] >= settings.horizon  # released at step H or later
         tail = tail + late * term["released_late"][None, :]
         in_system = in_system + term["n"] @ n[H - 1] + term["buffer"] @ buf[H - 1] + term["queue"] @ que[H - 1]
-    if settings.terminal_clearance:
-        # region r: every vehicle in it leaves by its MFD outflow, at most q_c L T_s a
-        # step, after the free-flow crossing the terminal cost already counts;
-        # origin o: its buffer enters at most b_max T_s a step
-        ff_region = net.length_km / (net.v_free * ts)
+    clearance = settings.terminal_clearance
+    queues = []
+    if "regions" in clearance:
+        # every vehicle in region r leaves by its MFD outflow, at most q_c L T_s a
+        # step, after the free-flow crossing the terminal cost already counts
         region_cap = net.q_c * L * ts
+        ff_region = net.length_km / (net.v_free * ts)
+        queues.append((n[H - 1] @ T(lay.layer_region), region_cap, ff_region * region_cap, jam))
+    if "buffers" in clearance:
+        # origin o's buffer enters at most b_max T_s a step; beyond the last tangent
+        # (a whole run's entries) the bound is looser, still valid
         entry_cap = b_ts[net.origins]
-        # beyond the last tangent the bound is looser, still valid: a whole run's entries
         top_buffer = np.full(O, float(net.max_steps) * entry_cap.max())
-        queues = [
-            (n[H - 1] @ T(lay.layer_region), region_cap, ff_region * region_cap, jam),
-            (buf[H - 1] @ T(lay.buffer_origin), entry_cap, np.zeros(O), top_buffer),
-        ]
-        for total, cap, free, top in queues:
-            slopes, intercepts = clearance_cuts(cap, free, top)
-            z = cp.Variable(total.shape[0])
-            cons.append(z >= 0)
-            cons.append(cp.reshape(z, (1, z.shape[0]), order="C")
-                        >= cp.multiply(slopes, cp.reshape(total, (1, total.shape[0]), order="C")) + intercepts)
-            in_system = in_system + cp.sum(z)
+        queues.append((buf[H - 1] @ T(lay.buffer_origin), entry_cap, np.zeros(O), top_buffer))
+    for total, cap, free, top in queues:
+        slopes, intercepts = clearance_cuts(cap, free, top)
+        z = cp.Variable(total.shape[0])
+        cons.append(z >= 0)
+        cons.append(cp.reshape(z, (1, z.shape[0]), order="C")
+                    >= cp.multiply(slopes, cp.reshape(total, (1, total.shape[0]), order="C")) + intercepts)
+        in_system = in_system + cp.sum(z)
+    # chargers: an EV connected after step H - 1 holds its charger for at least the
+    # shortest charge S, so until step H + S - 1 at most the chargers free at step
+    # H + s can have taken the EVs still waiting (in the network, a queue or a
+    # buffer); every one beyond waits that step, past the terminal cost's
+    # connection at once. Connections that end sooner free chargers sooner.
+    S = int(net.charging_steps[1:].min()) if G > 1 else 0
+    if "chargers" in clearance and V and S >= 1:
+        p["on_charger_after"] = cp.Parameter((S, R), nonneg=True, name="on_charger_after")
+        pools = charger_pools(net, settings.strategy)
+        to_region = sp.csr_matrix(  # EV buffer layers -> their origin's region
+            (np.ones(len(ev_cols)), (net.origins[ev_cols // (D * G)], ev_cols)), shape=(R, ODG))
+        waiting = (n[H - 1][lay.ev_layers] + que[H - 1]) @ T(lay.ev_region) + buf[H - 1] @ T(to_region)
+        busy = cp.reshape(_still_charging(stages, taus, settings.horizon, S, lay.ev_region_index, R)
+                          @ cp.vec(conn, order="C"), (S, R), order="C") + p["on_charger_after"]
+        y = cp.Variable((S, pools.shape[0]))
+        cons.append(y >= 0)
+        free = np.broadcast_to(pools @ net.chargers, (S, pools.shape[0]))
+        cons.append(y >= cp.reshape(waiting @ pools.T, (1, pools.shape[0]), order="C") + busy @ pools.T - free)
+        in_system = in_system + cp.sum(y)
     objective = (
         in_system
         + cp.sum(cp.multiply(tail, conn))
