@@ -346,7 +346,8 @@ def test_bad_names_exit_2(config, tmp_path, capsys, extra, message):
 
 
 def test_bad_numbers_are_usage_errors(config, tmp_path):
-    for bad in (["--control-period", "0"], ["--horizon", "-3"], ["--jobs", "x"], ["--mode", "closed"]):
+    for bad in (["--control-period", "0"], ["--horizon", "-3"], ["--jobs", "x"], ["--mode", "closed"],
+                ["--terminal-clearance", "chargers,queues"]):
         with pytest.raises(SystemExit) as e:
             cli.main(["--config", str(config), "--out", str(tmp_path / "x"), *bad])
         assert e.value.code == 2
@@ -367,3 +368,16 @@ def test_network_layout_uses_the_grid_when_there_is_one():
     dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)[np.triu_indices(5, 1)]
     assert dist.min() > 0.1  # no two regions on top of each other
     assert np.array_equal(pos, figures.layout_positions(net))  # deterministic
+
+
+def test_terminal_clearance_reaches_the_lp(config, tmp_path):
+    out = tmp_path / "tc"
+    assert cli.main(["--config", str(config), "--scenarios", "light", "--strategies", "nc", "--horizon", "6",
+                     "--terminal-clearance", "chargers,regions", "--max-steps", "3", "--out", str(out),
+                     "--no-progress", "--no-figures"]) == 0
+    assert json.loads((out / "run_info.json").read_text())["options"]["terminal_clearance"] == ["regions", "chargers"]
+    spec = json.loads(str(outputs.load_trajectory(out / "runs" / "light__nc.npz")["spec"]))
+    assert spec["terminal_clearance"] == ["regions", "chargers"]
+    parse = lambda *a: cli.build_parser().parse_args(["--out", str(out), *a])  # noqa: E731
+    assert parse("--terminal-clearance", "none").terminal_clearance == ()
+    assert parse().terminal_clearance == ("chargers",)

@@ -50,7 +50,7 @@ from mfd_coordinator.experiments.outputs import (
 from mfd_coordinator.experiments.runs import EXECUTORS, MODES, RunOutput, RunSpec, run_all, seed_everything
 from mfd_coordinator.experiments.summary import write_summary
 from mfd_coordinator.lp.plan import EXECUTIONS
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
+from mfd_coordinator.lp.problem import CLEARANCE, DEFAULT_HORIZON, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import CROSSOVER, ROUTES, SolverSettings
 from mfd_sim.network import ConfigError, load_network, packaged_config
 from mfd_sim.uncertainty import DEMAND_NOISES, Uncertainty
@@ -112,6 +112,16 @@ def _names(text: str) -> list[str]:
     return out
 
 
+def _clearance(text: str) -> tuple[str, ...]:
+    if text.strip() == "none":
+        return ()
+    parts = _names(text)
+    unknown = [p for p in parts if p not in CLEARANCE]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)} (from {', '.join(CLEARANCE)}, or none)")
+    return tuple(p for p in CLEARANCE if p in parts)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="mfd-experiment",
@@ -139,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: every stage one step)")
     ap.add_argument("--coarse-step", type=_positive_int, metavar="S", default=1,
                     help="mpc with --fine-steps: length in steps of the later stages (default: 1)")
+    ap.add_argument("--terminal-clearance", type=_clearance, metavar="LIST",
+                    default=ProblemSettings.terminal_clearance,
+                    help="mpc: capacity bounds added to the terminal cost-to-go, comma-separated from "
+                    f"{','.join(CLEARANCE)}, or none (default: {','.join(ProblemSettings.terminal_clearance)})")
     ap.add_argument("--execution", choices=EXECUTIONS, default="predicted",
                     help="mpc with M > 1: a held plan's later steps as shares of the sending flow at the state the "
                     "plan predicted (predicted, default) or at the measured state (measured: the planned vehicles, "
@@ -265,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps,
                 args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep, uncertainty,
-                args.crossover)
+                args.crossover, args.terminal_clearance)
         for sc in scenarios
         for st in args.strategies
         for rep in reps
@@ -289,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
             "control_period": args.control_period,
             "execution": args.execution,
             "fine_steps": args.fine_steps,
+            "terminal_clearance": list(args.terminal_clearance),
             "coarse_step": args.coarse_step,
             "solver": args.solver,
             "crossover": args.crossover,

@@ -56,6 +56,7 @@ class RunSpec:
     replication: int | None = None
     uncertainty: Uncertainty = field(default_factory=Uncertainty)  # mfd_sim.uncertainty; off by default
     crossover: str = "choose"  # SolverSettings.crossover
+    terminal_clearance: tuple[str, ...] = ProblemSettings.terminal_clearance  # mpc: ProblemSettings
 
     @property
     def key(self) -> str:
@@ -159,7 +160,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     if spec.mode in ("mpc", "mpc-lp"):
         horizon = int(spec.horizon or DEFAULT_HORIZON)
         problem = ProblemSettings(horizon=horizon, strategy=spec.strategy, fine_steps=spec.fine_steps,
-                                  coarse_step=spec.coarse_step)
+                                  coarse_step=spec.coarse_step, terminal_clearance=spec.terminal_clearance)
         if spec.mode == "mpc":
             plant, observe = world(net, spec)
             res = run_closed_loop(net, scenario, problem, solver, spec.control_period, spec.execution, limit, on_step,
