@@ -256,8 +256,9 @@ def run_closed_loop(
 
 # An open-loop plan is one large solve with no sampling interval to meet and no
 # re-solve to warm-start: HiGHS's interior point without crossover. Measured on the
-# default case at H = 180 (251k variables): light / proposed 57 iterations in 366 s,
-# while the dual simplex had not finished after 55 CPU-minutes.
+# default case at H = 180 (251k variables), two solves at a time: light / proposed 57
+# iterations in 366 s, heavy / wdm 108 in 884 s, while the dual simplex had not
+# finished after 55 CPU-minutes.
 OPEN_LOOP_SOLVER = SolverSettings(route="highs-ipm", crossover="off", time_limit_s=4 * 3600.0)
 
 

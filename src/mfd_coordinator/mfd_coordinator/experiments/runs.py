@@ -389,16 +389,20 @@ def _run_in_processes(net: Network, specs: list[RunSpec], jobs: int, board: Prog
             finished, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
             drain()
             for f in finished:
-                spec = futures[f]
-                try:
-                    out = f.result()
-                except BrokenProcessPool:
-                    lost.append(spec)
-                    continue
-                except Exception as err:  # noqa: BLE001 -- reported in the run's row
-                    out = failed_output(spec, err, traceback.format_exc())
-                done(out)
+                _collect(f, futures[f], BrokenProcessPool, lost, done)
     return lost
+
+
+def _collect(future, spec: RunSpec, lost_with_worker, lost: list, done) -> None:
+    """`done` with the future's output, or with its error as a failed row; `lost` if its worker died."""
+    try:
+        out = future.result()
+    except lost_with_worker:
+        lost.append(spec)
+        return
+    except Exception as err:  # noqa: BLE001 -- the run is reported in its row, the rest go on
+        out = failed_output(spec, err, traceback.format_exc())
+    done(out)
 
 
 def _run_on_dask(net: Network, specs: list[RunSpec], jobs: int, scheduler: str | None, execute, done) -> list[RunSpec]:
@@ -428,15 +432,7 @@ def _run_on_dask(net: Network, specs: list[RunSpec], jobs: int, scheduler: str |
             # data held by one worker dies with it and cancels every run needing it
             futures = {client.submit(execute, net, s, key=f"mfd-run-{batch}-{s.key}", pure=False): s for s in specs}
             for fut in as_completed(futures):
-                spec = futures[fut]
-                try:
-                    out = fut.result()
-                except KilledWorker:
-                    lost.append(spec)
-                    continue
-                except Exception as err:  # noqa: BLE001 -- the run is reported, the rest go on
-                    out = failed_output(spec, err, traceback.format_exc())
-                done(out)
+                _collect(fut, futures[fut], KilledWorker, lost, done)
         finally:
             client.close()
             if cluster is not None:
@@ -480,24 +476,23 @@ def run_all(
     try:
         execute = execute or safe_execute
         if executor == "dask":
-            lost = _run_on_dask(net, specs, jobs, scheduler, execute, done)
-            # a dead worker's runs again one at a time, so only a run that kills
-            # its worker when it runs alone is reported failed
-            for spec in lost:
-                if _run_on_dask(net, [spec], 1, scheduler, execute, done):
-                    done(failed_output(spec, RuntimeError("its Dask worker died (run alone, it died again)")))
+            def run_some(some, n):
+                return _run_on_dask(net, some, n, scheduler, execute, done)
         elif jobs <= 1 or len(specs) <= 1:
             for spec in specs:
                 report = lambda ev, _s=spec, **d: board.handle(_s.key, _s.label, ev, d)  # noqa: E731
                 done(execute(net, spec, report))
+            run_some = None
         else:
-            lost = _run_in_processes(net, specs, jobs, board, done, execute)
-            # a worker that died broke the pool and every run it still had: each of
-            # those again in a process of its own, so only the one that kills its
-            # process is reported failed
-            for spec in lost:
-                if _run_in_processes(net, [spec], 1, board, done, execute):
-                    done(failed_output(spec, RuntimeError("its worker process died (run alone, it died again)")))
+            def run_some(some, n):
+                return _run_in_processes(net, some, n, board, done, execute)
+        if run_some is not None:
+            # a dying worker takes every run it still had (a broken process pool, a
+            # Dask worker's tasks): each of those again alone, so only a run that
+            # kills its worker when it runs alone is reported failed
+            for spec in run_some(specs, jobs):
+                if run_some([spec], 1):
+                    done(failed_output(spec, RuntimeError(f"its {executor} worker died (run alone, it died again)")))
     finally:
         board.close()
     return [outputs[s.key] for s in specs]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mfd_coordinator.lp.index_map import IndexMap
-from mfd_coordinator.lp.problem import LPParameters
+from mfd_coordinator.lp.problem import LPParameters, shortest_charge
 from mfd_sim.model import sending_flow
 from mfd_sim.network import Network
 from mfd_sim.plant import PlantState
@@ -24,7 +24,7 @@ def lp_parameters(net: Network, lay: IndexMap, state: PlantState, forecast: np.n
     s = min(H, rel.shape[1])
     release[:s] = rel[:, :s].T
     # after step H + s, EVs in release slots beyond H + s are still charging (slot j: released in step j)
-    S = int(net.charging_steps[1:].min()) if net.n_groups > 1 else 0
+    S = shortest_charge(net)
     slots = state.release.sum(axis=(1, 2))  # (R, slots)
     on_charger_after = np.array([slots[:, H + j + 1:].sum(axis=1) for j in range(S)]).reshape(S, net.n_regions)
     return LPParameters(

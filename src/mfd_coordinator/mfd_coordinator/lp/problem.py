@@ -290,6 +290,11 @@ def clearance_cuts(capacity: np.ndarray, free: np.ndarray, top: np.ndarray) -> t
     return slopes, intercepts
 
 
+def shortest_charge(net: Network) -> int:
+    """Steps of the shortest charge of any EV group (0 without EV groups): how long a charger stays taken."""
+    return int(net.charging_steps[1:].min()) if net.n_groups > 1 else 0
+
+
 def charger_pools(net: Network, strategy: str) -> np.ndarray:
     """(P, R) 0/1: the regions whose chargers an EV waiting in them may use.
 
@@ -489,7 +494,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     # H + s can have taken the EVs still waiting (in the network, a queue or a
     # buffer); every one beyond waits that step, past the terminal cost's
     # connection at once. Connections that end sooner free chargers sooner.
-    S = int(net.charging_steps[1:].min()) if G > 1 else 0
+    S = shortest_charge(net)
     if "chargers" in clearance and V and S >= 1:
         p["on_charger_after"] = cp.Parameter((S, R), nonneg=True, name="on_charger_after")
         pools = charger_pools(net, settings.strategy)
