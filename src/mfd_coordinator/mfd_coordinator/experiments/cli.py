@@ -62,7 +62,7 @@ class UsageError(ValueError):
     pass
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
@@ -82,7 +82,7 @@ def _float(text: str, low: float, inclusive: bool) -> float:
     return v
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
     return _float(text, 0.0, inclusive=False)
 
 
@@ -101,7 +101,7 @@ def _scale(text: str) -> tuple[float, float, float]:
     return values
 
 
-def _names(text: str) -> list[str]:
+def name_list(text: str) -> list[str]:
     out = []
     for part in text.split(","):
         part = part.strip()
@@ -115,7 +115,7 @@ def _names(text: str) -> list[str]:
 def _clearance(text: str) -> tuple[str, ...]:
     if text.strip() == "none":
         return ()
-    parts = _names(text)
+    parts = name_list(text)
     unknown = [p for p in parts if p not in CLEARANCE]
     if unknown:
         raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)} (from {', '.join(CLEARANCE)}, or none)")
@@ -131,23 +131,23 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     ap.add_argument("--config", metavar="PATH", help="network YAML (default: the packaged manhattan16.yaml)")
-    ap.add_argument("--scenarios", type=_names, metavar="LIST",
+    ap.add_argument("--scenarios", type=name_list, metavar="LIST",
                     help="comma-separated scenario names from the config (default: all, in file order)")
-    ap.add_argument("--strategies", type=_names, metavar="LIST", default=list(STRATEGIES),
+    ap.add_argument("--strategies", type=name_list, metavar="LIST", default=list(STRATEGIES),
                     help=f"comma-separated, from {','.join(STRATEGIES)} (default: all)")
     ap.add_argument("--mode", choices=MODES, default="mpc",
                     help="mpc: rolling horizon (default); open-loop: one solve over the whole run; mpc-lp / "
                     "open-loop-lp: the same on the LP's own model instead of the plant (its own prediction)")
-    ap.add_argument("--horizon", type=_positive_int, metavar="H",
+    ap.add_argument("--horizon", type=positive_int, metavar="H",
                     help=f"prediction horizon in steps (default: {DEFAULT_HORIZON} for mpc, the run length for "
                     "open-loop)")
-    ap.add_argument("--control-period", type=_positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
+    ap.add_argument("--control-period", type=positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
                     help="mpc: re-solve every M steps, executing the plan in between "
                     f"(default: {DEFAULT_CONTROL_PERIOD})")
-    ap.add_argument("--fine-steps", type=_positive_int, metavar="F",
+    ap.add_argument("--fine-steps", type=positive_int, metavar="F",
                     help="mpc: the LP's first F stages are one step long, the rest --coarse-step steps "
                     "(default: every stage one step)")
-    ap.add_argument("--coarse-step", type=_positive_int, metavar="S", default=1,
+    ap.add_argument("--coarse-step", type=positive_int, metavar="S", default=1,
                     help="mpc with --fine-steps: length in steps of the later stages (default: 1)")
     ap.add_argument("--terminal-clearance", type=_clearance, metavar="LIST",
                     default=ProblemSettings.terminal_clearance,
@@ -163,18 +163,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--crossover", choices=CROSSOVER,
                     help="interior point's crossover to a basic solution, for cold solves (default: choose; open "
                     f"loop: {OPEN_LOOP_SOLVER.crossover})")
-    ap.add_argument("--time-limit", type=_positive_float, metavar="S",
+    ap.add_argument("--time-limit", type=positive_float, metavar="S",
                     help="time limit per solve in seconds (default: the solver settings' default, "
                     f"{SolverSettings.time_limit_s:g}; open loop: {OPEN_LOOP_SOLVER.time_limit_s:g})")
-    ap.add_argument("--warm-iterations", type=_positive_int, metavar="N",
+    ap.add_argument("--warm-iterations", type=positive_int, metavar="N",
                     help="route highs: dual simplex iterations of a warm start before the interior point takes over "
                     "(default: the solver settings' default, 5000)")
-    ap.add_argument("--jobs", type=_positive_int, metavar="N",
+    ap.add_argument("--jobs", type=positive_int, metavar="N",
                     help="parallel worker processes (default: usable cores, at most the number of runs)")
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed for anything random (default: 0)")
-    ap.add_argument("--max-steps", type=_positive_int, metavar="K",
+    ap.add_argument("--max-steps", type=positive_int, metavar="K",
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
-    ap.add_argument("--replications", type=_positive_int, default=1, metavar="N",
+    ap.add_argument("--replications", type=positive_int, default=1, metavar="N",
                     help="run every (scenario, strategy) N times, replication k with the draws of seed (S, k), the "
                     "same for every strategy; writes summary.csv / summary.md / paired.csv and spread.png (default 1)")
     unc = ap.add_argument_group("uncertainty (all off by default; docs/experiments.md, mfd_sim/uncertainty.py)")

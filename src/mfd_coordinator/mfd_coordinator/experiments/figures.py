@@ -44,7 +44,7 @@ def _label(strategy: str) -> str:
     return STRATEGY_LABEL.get(strategy, strategy)
 
 
-def _colour(strategy: str, i: int) -> str:
+def strategy_colour(strategy: str, i: int) -> str:
     return STRATEGY_COLOUR.get(strategy, f"C{(i + 4) % 10}")
 
 
@@ -54,7 +54,7 @@ def _scenario_title(net: Network | None, name: str) -> str:
     return name
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     fig.savefig(path, dpi=DPI, bbox_inches="tight", metadata={"Software": None})
     plt.close(fig)
     return path
@@ -124,7 +124,7 @@ def times_figure(path: Path, rows: list[dict], scenarios: list[str], strategies:
                 ("total", "total = travel + waiting"))]
     fig.legend(handles=handles, loc="lower center", ncol=3, frameon=False, bbox_to_anchor=(0.5, -0.02))
     fig.tight_layout(rect=(0, 0.07, 1, 1))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- heatmaps -----------------------------------------------------------------------
@@ -178,7 +178,7 @@ def density_figure(path: Path, runs: dict, scenarios: list[str], strategies: lis
         cb.ax.axhline(rc, color="white", linewidth=2)
         cb.set_label(f"density ρ [veh/km]   (white line: critical density $\\rho_c$ = {rc:g})")
     fig.suptitle("Regional density over time (grey: run already over)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 STATION_STRATEGIES = ("proposed", "wdm", "sp")
@@ -235,7 +235,7 @@ def stations_figure(path: Path, runs: dict, scenarios: list[str], strategies: li
         bar.set_label(f"queued EVs [veh]  (queue capacity Q̄ = {qmax:g})")
     fig.suptitle(f"Charging stations, {_scenario_title(net, sc) if sc else 'no run'}{note}"
                  " (grey: run already over)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- vehicles.png -------------------------------------------------------------------
@@ -253,7 +253,7 @@ def vehicles_figure(path: Path, runs: dict, scenarios: list[str], strategies: li
             for k, st in enumerate(strategies):
                 traj = runs.get((sc, st))
                 if traj is not None and traj[key].size:
-                    ax.plot(traj["time_min"], traj[key], color=_colour(st, k), label=_label(st), linewidth=1.4)
+                    ax.plot(traj["time_min"], traj[key], color=strategy_colour(st, k), label=_label(st), linewidth=1.4)
             ax.set_xlim(0, t_end)
             top = max([float(np.max(runs[(sc, st)][key], initial=0.0)) for st in strategies
                        if runs.get((sc, st)) is not None] + [0.0])
@@ -265,11 +265,12 @@ def vehicles_figure(path: Path, runs: dict, scenarios: list[str], strategies: li
                 ax.set_title(_scenario_title(net, sc))
             if i == len(quantities) - 1:
                 ax.set_xlabel("time [min]")
-    handles = [Line2D([], [], color=_colour(s, k), label=_label(s), linewidth=2) for k, s in enumerate(strategies)]
+    handles = [Line2D([], [], color=strategy_colour(s, k), label=_label(s), linewidth=2)
+               for k, s in enumerate(strategies)]
     fig.legend(handles=handles, loc="lower center", ncol=max(1, len(handles)), frameon=False,
                bbox_to_anchor=(0.5, -0.01))
     fig.tight_layout(rect=(0, 0.04, 1, 1))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- network.png --------------------------------------------------------------------
@@ -370,7 +371,7 @@ def network_figure(path: Path, net: Network):
         f"C̄ = {net.chargers.max():g} chargers, Q̄ = {net.queue.max():g} queue places per region, L = {L:g} km",
         fontsize=10,
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- spread.png (replications) ----------------------------------------------------------
@@ -390,11 +391,11 @@ def spread_figure(path: Path, rows: list[dict], scenarios: list[str], strategies
             box = ax.boxplot([data[i] for i in shown], positions=shown, widths=0.5, patch_artist=True,
                              showfliers=False, medianprops={"color": "black"})
             for patch, i in zip(box["boxes"], shown):
-                patch.set_facecolor(_colour(strategies[i], i))
+                patch.set_facecolor(strategy_colour(strategies[i], i))
                 patch.set_alpha(0.35)
             for i in shown:
                 jitter = np.linspace(-0.12, 0.12, len(data[i])) if len(data[i]) > 1 else np.zeros(1)
-                ax.plot(i + jitter, data[i], "o", ms=3.5, color=_colour(strategies[i], i))
+                ax.plot(i + jitter, data[i], "o", ms=3.5, color=strategy_colour(strategies[i], i))
         for i, d in enumerate(data):
             if not d:
                 ax.text(i, 0.5, "n/a", ha="center", transform=ax.get_xaxis_transform(), color="0.4")
@@ -408,7 +409,7 @@ def spread_figure(path: Path, rows: list[dict], scenarios: list[str], strategies
             ax.set_ylabel("average total time per vehicle [min]")
     fig.suptitle("Spread over the replications (same seeds for every strategy)", fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def all_figures(out: Path, net: Network, rows: list[dict], runs: dict, scenarios: list[str],

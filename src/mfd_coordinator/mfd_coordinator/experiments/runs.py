@@ -94,7 +94,7 @@ def step_limit(net: Network, spec: RunSpec) -> int:
     return min(net.max_steps, spec.max_steps) if spec.max_steps else net.max_steps
 
 
-def _solver_settings(spec: RunSpec) -> SolverSettings:
+def solver_settings_of(spec: RunSpec) -> SolverSettings:
     kw = {"route": spec.solver, "crossover": spec.crossover}
     if spec.time_limit_s is not None:
         kw["time_limit_s"] = spec.time_limit_s
@@ -103,7 +103,7 @@ def _solver_settings(spec: RunSpec) -> SolverSettings:
     return SolverSettings(**kw)
 
 
-def _step_arrays(statuses: list, steps: int) -> dict:
+def step_arrays(statuses: list, steps: int) -> dict:
     """Per-step solver columns aligned with the plant records."""
     solved = np.zeros(steps, dtype=bool)
     times = np.zeros(steps)
@@ -142,7 +142,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     if spec.mode not in MODES:
         raise ValueError(f"mode: {spec.mode!r} (one of {', '.join(MODES)})")
     scenario = net.scenario(spec.scenario)
-    solver = _solver_settings(spec)
+    solver = solver_settings_of(spec)
     limit = step_limit(net, spec)
     report("start", total=limit)
 
@@ -183,7 +183,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     m = res.metrics.as_dict()
     steps = len(res.records)
     tracking = tracking_errors(net, res.records, res.statuses)
-    cols = _step_arrays(res.statuses, steps)
+    cols = step_arrays(res.statuses, steps)
     times = np.asarray(res.solve_times, dtype=float)
     state = res.final_state
     demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min

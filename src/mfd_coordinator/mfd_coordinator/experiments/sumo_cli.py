@@ -27,7 +27,7 @@ from pathlib import Path
 
 import yaml
 
-from mfd_coordinator.experiments.cli import UsageError, _names, _positive_float, _positive_int
+from mfd_coordinator.experiments.cli import UsageError, name_list, positive_float, positive_int
 from mfd_coordinator.experiments.outputs import (
     CONFIG_COPY,
     command_line,
@@ -56,29 +56,29 @@ def build_parser() -> argparse.ArgumentParser:
         "beside it); write metrics, trajectories and figures to --out.",
     )
     ap.add_argument("--network", metavar="PATH", help="network YAML (default: the packaged manhattan16.yaml)")
-    ap.add_argument("--scenarios", type=_names, metavar="LIST", default=["heavy"],
+    ap.add_argument("--scenarios", type=name_list, metavar="LIST", default=["heavy"],
                     help="comma-separated scenario names of the network file (default: heavy)")
-    ap.add_argument("--strategies", type=_names, metavar="LIST", default=["proposed", "wdm", NO_CONTROL],
+    ap.add_argument("--strategies", type=name_list, metavar="LIST", default=["proposed", "wdm", NO_CONTROL],
                     help=f"comma-separated, from {','.join(SUMO_STRATEGIES)} (default: proposed,wdm,none)")
     ap.add_argument("--calibrate", type=_levels, metavar="LEVELS",
                     help="first fit an MFD per region from uncontrolled SUMO runs at these multiples of the first "
                     "scenario's demand (e.g. 0.25,0.5,0.75,1), and run on the fitted network file")
-    ap.add_argument("--steps", type=_positive_int, metavar="K",
+    ap.add_argument("--steps", type=positive_int, metavar="K",
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
-    ap.add_argument("--horizon", type=_positive_int, metavar="H", default=DEFAULT_HORIZON,
+    ap.add_argument("--horizon", type=positive_int, metavar="H", default=DEFAULT_HORIZON,
                     help=f"prediction horizon in steps (default: {DEFAULT_HORIZON})")
-    ap.add_argument("--control-period", type=_positive_int, metavar="M", default=1,
+    ap.add_argument("--control-period", type=positive_int, metavar="M", default=1,
                     help="re-solve every M steps (default: 1)")
     ap.add_argument("--solver", choices=ROUTES, default="highs", metavar="ROUTE",
                     help=f"solver route, one of {', '.join(ROUTES)} (default: highs)")
-    ap.add_argument("--time-limit", type=_positive_float, metavar="S", help="time limit per solve in seconds")
+    ap.add_argument("--time-limit", type=positive_float, metavar="S", help="time limit per solve in seconds")
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the street network, demand and SUMO")
-    ap.add_argument("--jobs", type=_positive_int, metavar="N",
+    ap.add_argument("--jobs", type=positive_int, metavar="N",
                     help="SUMO runs at a time, one process each (default: usable cores, at most the runs)")
-    ap.add_argument("--block", type=_positive_int, default=3, metavar="B", help="intersections per region side (3)")
-    ap.add_argument("--spacing", type=_positive_float, default=300.0, metavar="M", help="street length, m (300)")
-    ap.add_argument("--lanes", type=_positive_int, default=2, metavar="N", help="lanes per direction (2)")
-    ap.add_argument("--speed", type=_positive_float, default=13.89, metavar="MPS", help="speed limit, m/s (13.89)")
+    ap.add_argument("--block", type=positive_int, default=3, metavar="B", help="intersections per region side (3)")
+    ap.add_argument("--spacing", type=positive_float, default=300.0, metavar="M", help="street length, m (300)")
+    ap.add_argument("--lanes", type=positive_int, default=2, metavar="N", help="lanes per direction (2)")
+    ap.add_argument("--speed", type=positive_float, default=13.89, metavar="MPS", help="speed limit, m/s (13.89)")
     ap.add_argument("--no-mfd", action="store_true", help="skip the same runs on the MFD plant")
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--out", required=True, metavar="DIR", help="output directory (created; files in it replaced)")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mfd_coordinator.experiments.figures import _colour, _save
+from mfd_coordinator.experiments.figures import save_figure, strategy_colour
 from mfd_sim.network import Network
 from mfd_sim.sumo.scenario import grid_shape
 
@@ -33,7 +33,7 @@ def travel_times_figure(path: Path, scenario: str, runs: dict[str, dict]) -> Pat
             top = max(top, float(np.percentile(total, 99.5)))
         label = f"{strategy} ({done.sum()} / {done.size} exited)"
         for ax, x in zip(axes, (travel, total)):
-            ax.hist(x, bins=np.linspace(0, top, 60), histtype="step", color=_colour(strategy, i), label=label,
+            ax.hist(x, bins=np.linspace(0, top, 60), histtype="step", color=strategy_colour(strategy, i), label=label,
                     density=True)
     axes[0].set_title(f"SUMO, {scenario}: time driving (entry to exit, charging excluded)", fontsize=9)
     axes[1].set_title("total time (request to exit: buffer, queue and driving; charging excluded)", fontsize=9)
@@ -42,7 +42,7 @@ def travel_times_figure(path: Path, scenario: str, runs: dict[str, dict]) -> Pat
         ax.set_xlim(0, top)
     axes[0].set_ylabel("share of vehicles per minute")
     axes[1].legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def accumulation_figure(path: Path, net: Network, scenario: str, sumo: dict[str, dict], mfd: dict[str, dict]) -> Path:
@@ -51,7 +51,7 @@ def accumulation_figure(path: Path, net: Network, scenario: str, sumo: dict[str,
     rows, cols = grid_shape(net)
     fig, axes = plt.subplots(rows, cols, figsize=(2.8 * cols, 2.0 * rows), sharex=True, sharey=True, squeeze=False)
     for i, (strategy, traj) in enumerate(sumo.items()):
-        c = _colour(strategy, i)
+        c = strategy_colour(strategy, i)
         for r in range(net.n_regions):
             ax = axes[divmod(r, cols)]
             ax.plot(traj["time_min"], traj["density"][:, r] * net.length_km[r], color=c, lw=1,
@@ -68,4 +68,4 @@ def accumulation_figure(path: Path, net: Network, scenario: str, sumo: dict[str,
         ax.set_ylabel("vehicles")
     axes[0, 0].legend(fontsize=6)
     fig.suptitle(f"{scenario}: vehicles driving in each region, SUMO (solid) and the MFD plant (dashed)", fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)

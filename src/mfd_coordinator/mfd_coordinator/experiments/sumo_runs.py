@@ -14,7 +14,7 @@ import numpy as np
 
 from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
 from mfd_coordinator.experiments.outputs import FAILED_SOURCES, tracking_columns
-from mfd_coordinator.experiments.runs import RunOutput, RunSpec, _solver_settings, _step_arrays, step_limit
+from mfd_coordinator.experiments.runs import RunOutput, RunSpec, solver_settings_of, step_arrays, step_limit
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_sim.metrics import trajectory_arrays
 from mfd_sim.plant import Plant
@@ -34,7 +34,7 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
     horizon = int(spec.horizon or DEFAULT_HORIZON)
     coord = None
     if spec.strategy != NO_CONTROL:
-        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), _solver_settings(spec),
+        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), solver_settings_of(spec),
                             spec.control_period)
     report("start", total=limit)
     t0 = time.perf_counter()
@@ -63,7 +63,7 @@ def execute_mfd_run(net, spec: RunSpec) -> RunOutput:
     horizon = int(spec.horizon or DEFAULT_HORIZON)
     coord = None
     if spec.strategy != NO_CONTROL:
-        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), _solver_settings(spec),
+        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), solver_settings_of(spec),
                             spec.control_period)
     t0 = time.perf_counter()
     trace = run(Plant(net, scenario), controller(coord, scenario) if coord is not None else None, step_limit(net, spec))
@@ -77,7 +77,7 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
     statuses = trace.reports if coord is not None else []
     steps = len(records)
     tracking = tracking_errors(net, records, statuses) if coord is not None else np.full(steps, np.nan)
-    cols = _step_arrays(statuses, steps) if coord is not None else _no_solves(steps)
+    cols = step_arrays(statuses, steps) if coord is not None else _no_solves(steps)
     times = cols["solve_time_s"][cols["solved"]]
     demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min
     row = {

@@ -22,6 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON
+from mfd_coordinator.lp.solvers import SolverSettings
+
+# A single solve of a far-from-warm state may take longer than the coordinator's
+# real-time limit: the route and scaling cases measure the solver, not the loop.
+SINGLE_SOLVE_LIMIT_S = 120.0
+
 
 def _states(net, scenario, first: int, count: int):
     from mfd_sim.runner import run_plant
@@ -138,12 +145,14 @@ def _grid_of(config: str) -> tuple[int, int]:
     return grid_shape(net) or (net.n_regions, 1)
 
 
-def run_case(grid, horizon, route, reps=3, naive=False, time_limit=120.0, wall_limit=900.0, first_step=30):
+def run_case(grid, horizon, route, reps=3, naive=False, time_limit=SINGLE_SOLVE_LIMIT_S, wall_limit=900.0,
+             first_step=30):
     """Run one case in a child process; returns what it reported before finishing or the wall limit."""
     return _run_child(_case, (grid, horizon, route, reps, naive, time_limit, first_step), wall_limit)
 
 
-def run_closed_loop_case(horizon, period, steps, route, time_limit=120.0, wall_limit=900.0, config=None):
+def run_closed_loop_case(horizon, period, steps, route, time_limit=SolverSettings.time_limit_s, wall_limit=900.0,
+                         config=None):
     """The default case in closed loop (heavy, proposed) for `steps` steps, one row per solve."""
     return _run_child(_closed_loop_case, (horizon, period, steps, route, time_limit, config), wall_limit)
 
@@ -259,21 +268,24 @@ def machine() -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mfd-bench", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="bench-results", help="folder for bench.csv")
-    ap.add_argument("--horizon", type=int, default=60, help="horizon of the route comparison (default 60)")
+    ap.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
+                    help=f"horizon of the route comparison (default {DEFAULT_HORIZON}, the coordinator's)")
     ap.add_argument("--routes", default="highs,highs-ipm,clarabel,cvxpy-highs,cvxpy-clarabel")
     ap.add_argument("--reps", type=int, default=3,
                     help="re-solves per case after the first solve, on consecutive MPC states (median reported)")
-    ap.add_argument("--time-limit", type=float, default=120.0, help="solver time limit per solve, s")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help=f"solver time limit per solve, s (default {SINGLE_SOLVE_LIMIT_S:g} for the route and "
+                         f"scaling cases; the coordinator's, {SolverSettings.time_limit_s:g}, in closed loop)")
     ap.add_argument("--wall-limit", type=float, default=900.0, help="wall-clock limit per case, s")
-    ap.add_argument("--scaling", default="4x4:30,4x4:60,4x4:120,8x8:60,12x12:60",
+    ap.add_argument("--scaling", default="4x4:20,4x4:40,4x4:60,8x8:20,12x12:20",
                     help="grid:horizon cases for the scaling table (route highs-ipm); '' for none")
     ap.add_argument("--scaling-route", default="highs-ipm")
     ap.add_argument("--no-naive", action="store_true", help="skip the rebuild-every-step route")
-    ap.add_argument("--closed-loop", default="30:1:167,60:1:8,grid12x12:20:1:15",
-                    help="[NETWORK:]H:M:steps cases in closed loop (heavy, proposed, from an empty network; "
-                         "NETWORK a packaged network file without .yaml, default manhattan16), each with "
-                         "--closed-loop-routes; '' for none")
-    ap.add_argument("--closed-loop-routes", default="highs,highs-ipm")
+    ap.add_argument("--closed-loop", default=f"{DEFAULT_HORIZON}:1:360,40:1:360,grid12x12:{DEFAULT_HORIZON}:1:15",
+                    help="[NETWORK:]H:M:steps cases in closed loop (heavy, proposed, from an empty network, "
+                         "until every vehicle exited or `steps`; NETWORK a packaged network file without .yaml, "
+                         "default manhattan16), each with --closed-loop-routes; '' for none")
+    ap.add_argument("--closed-loop-routes", default="highs")
     args = ap.parse_args(argv)
 
     cases = [("route", (4, 4), args.horizon, r, False) for r in args.routes.split(",") if r]
@@ -297,9 +309,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, grid, H, route, extra in cases:
         if name.startswith("closed loop"):
             m, k, config = extra
-            out = run_closed_loop_case(H, m, k, route, args.time_limit, args.wall_limit, config)
+            limit = args.time_limit or SolverSettings.time_limit_s
+            out = run_closed_loop_case(H, m, k, route, limit, args.wall_limit, config)
         else:
-            out = run_case(grid, H, route, args.reps, extra, args.time_limit, args.wall_limit)
+            limit = args.time_limit or SINGLE_SOLVE_LIMIT_S
+            out = run_case(grid, H, route, args.reps, extra, limit, args.wall_limit)
         row = _summary(name, grid, H, route, out)
         table.append(row)
         print("  " + "  ".join(f"{k}={v}" for k, v in row.items()), flush=True)
