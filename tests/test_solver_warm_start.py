@@ -32,7 +32,7 @@ def test_a_stalled_warm_start_is_finished_by_the_interior_point_whose_basis_seed
     reference = LPSolver(cpb, SolverSettings(route="highs-ipm"))
     lp = LPSolver(cpb, SolverSettings(route="highs", warm_iteration_limit=0))  # every warm start stalls
     first = lp.solve(values[0])
-    # a cold start has no budget: nothing better to give way to
+    # the cold start has its own budget (cold_budget), which this small case stays within
     assert first.ok and first.method == "cold simplex" and first.status == "optimal"
     stalled = lp.solve(values[1])
     assert stalled.ok and stalled.method == "interior point after warm stall"
@@ -79,10 +79,43 @@ def test_the_default_budget_grows_with_the_lp():
     assert lp.warm_iteration_limit == round(0.175 * lp.sizes()["variables"]) > 5000
 
 
+def test_exactly_the_cold_starts_over_their_budget_give_way_and_seed_the_warm_start(case):
+    cpb, values = case
+    probe = LPSolver(cpb, SolverSettings(route="highs")).solve(values[0])
+    assert probe.method == "cold simplex" and probe.iterations >= 2
+    # HiGHS stops when the count reaches the limit, so a solve of N iterations needs a limit of N + 1
+    within = LPSolver(cpb, SolverSettings(route="highs", cold_iteration_limit=probe.iterations + 1)).solve(values[0])
+    assert within.method == "cold simplex" and within.iterations == probe.iterations
+    lp = LPSolver(cpb, SolverSettings(route="highs", cold_iteration_limit=probe.iterations - 1))
+    stalled = lp.solve(values[0])
+    assert stalled.ok and stalled.method == "interior point after cold stall"
+    assert stalled.objective == pytest.approx(probe.objective, rel=1e-6, abs=1e-6)
+    assert stalled.iterations > probe.iterations - 1  # the simplex's whole budget plus the interior point's
+    nxt = lp.solve(values[1])  # crossover's basis seeds the warm start
+    assert nxt.ok and nxt.method == "warm simplex"
+    lp.forget_warm_start()  # no basis again: the cold start and its budget again
+    assert lp.solve(values[2]).method in ("cold simplex", "interior point after cold stall")
+
+
+def test_the_cold_budget_lets_an_empty_network_run_through_and_stops_a_loaded_one():
+    from mfd_coordinator.lp.solvers import cold_budget
+
+    auto = SolverSettings()
+    # one iteration per variable, at least 5000: from the empty network the cold
+    # dual simplex took 12,567 (16 regions, H = 20) and 212,762 (144 regions)
+    # iterations, from the loaded one at step 30 77,704 (16 regions)
+    assert cold_budget(auto, 27_920) == 27_920 and 12_567 < 27_920 < 77_704
+    assert cold_budget(auto, 517_600) == 517_600 > 212_762
+    assert cold_budget(auto, 1000) == 5000
+    assert cold_budget(SolverSettings(cold_iteration_limit=7), 517_600) == 7
+
+
 def test_a_negative_or_fractional_iteration_budget_is_refused():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="warm_iteration_limit"):
             SolverSettings(warm_iteration_limit=bad)
+        with pytest.raises(ValueError, match="cold_iteration_limit"):
+            SolverSettings(cold_iteration_limit=bad)
     with pytest.raises(ValueError, match="dual_edge_weight"):
         SolverSettings(dual_edge_weight="fastest")
     with pytest.raises(ValueError, match="crossover"):

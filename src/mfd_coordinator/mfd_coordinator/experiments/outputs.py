@@ -95,7 +95,7 @@ TRAJECTORY_KEYS = (
     "solve_time_s",  # solver + setup time of that solve (0 where none)
     "source",  # str: solve / plan / fallback-plan / default
     "solver_status",  # str
-    "solve_method",  # str: warm simplex / cold simplex / interior point / interior point after warm stall
+    "solve_method",  # str: warm simplex / cold simplex / interior point / interior point after warm (cold) stall
 )
 
 

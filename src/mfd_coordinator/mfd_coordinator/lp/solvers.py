@@ -10,7 +10,9 @@ values (about a millisecond) to get the conic data ``A x + s = b`` with
   (still dual feasible: the cost and the matrix never change);
   when a warm start stalls (``warm_iteration_limit`` simplex iterations), the
   interior point finishes the solve with crossover, and its optimal basis
-  seeds the next warm start.  The budget counts iterations, not seconds, so
+  seeds the next warm start; a start without a basis (the first solve, or
+  after a failed one) runs the dual simplex within ``cold_budget`` iterations,
+  then the interior point in the same way.  The budgets count iterations, not seconds, so
   which way a solve goes (and so the plan, where the LP has several optima)
   is the same on an idle and on a loaded machine; ``time_limit_s`` is only
   the real-time safety net, after which the caller falls back;
@@ -63,6 +65,9 @@ class SolverSettings:
     # network, a few stall for many thousands; the interior point's time hardly
     # depends on the state.  None: from the LP's size (`warm_budget`).
     warm_iteration_limit: int | None = None
+    # route "highs": the same for a dual simplex started without a basis (the
+    # first solve, or after a failed one).  None: from the LP's size (`cold_budget`).
+    cold_iteration_limit: int | None = None
     # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
     # here), "devex" or "dantzig"
     dual_edge_weight: str = "choose"
@@ -81,12 +86,12 @@ class SolverSettings:
             raise ValueError(f"crossover: {self.crossover!r} (one of {', '.join(CROSSOVER)})")
         if self.dual_edge_weight not in EDGE_WEIGHTS:
             raise ValueError(f"dual_edge_weight: {self.dual_edge_weight!r} (one of {', '.join(EDGE_WEIGHTS)})")
-        limit = self.warm_iteration_limit
-        if limit is not None and (not isinstance(limit, (int, np.integer)) or isinstance(limit, bool) or limit < 0):
-            raise ValueError(
-                f"warm_iteration_limit: must be a whole number of iterations >= 0 (or None: from the LP's size), "
-                f"got {limit!r}"
-            )
+        for name in ("warm_iteration_limit", "cold_iteration_limit"):
+            limit = getattr(self, name)
+            if limit is not None and (not isinstance(limit, (int, np.integer)) or isinstance(limit, bool) or limit < 0):
+                raise ValueError(
+                    f"{name}: must be a whole number of iterations >= 0 (or None: from the LP's size), got {limit!r}"
+                )
 
 
 # The warm start's default budget grows with the LP: a cold interior point costs
@@ -107,6 +112,25 @@ def warm_budget(settings: SolverSettings, variables: int) -> int:
     return max(WARM_ITERATIONS_MIN, round(WARM_ITERATIONS_PER_VARIABLE * variables))
 
 
+# A cold dual simplex (no basis: the first solve, or after a failed warm start)
+# is fast from a nearly empty network and slow from a loaded one, so it too
+# has a budget, after which the interior point (with crossover, whose basis
+# seeds the warm starts) finishes the solve. Measured (heavy, H = 20): from the
+# empty network 12,567 iterations on 16 regions (27,920 variables, 0.53 s) and
+# 212,762 on 144 (517,600 variables, 49 s), about 0.45 per variable; from the
+# loaded network at step 30 on 16 regions 77,704 (2.8 per variable, 67 s)
+# against 7-8 s for the interior point. One iteration per variable lets every
+# start from an empty network run through and stops the loaded ones early.
+COLD_ITERATIONS_PER_VARIABLE = 1.0
+
+
+def cold_budget(settings: SolverSettings, variables: int) -> int:
+    """The iteration budget of a dual simplex started without a basis: the setting, or from the LP's size."""
+    if settings.cold_iteration_limit is not None:
+        return int(settings.cold_iteration_limit)
+    return max(WARM_ITERATIONS_MIN, round(COLD_ITERATIONS_PER_VARIABLE * variables))
+
+
 @dataclass
 class SolveResult:
     status: str  # "optimal" or the reason it is not
@@ -117,7 +141,8 @@ class SolveResult:
     iterations: int = 0
     values: dict = field(default_factory=dict)  # variable name -> array (H, ...)
     # how the solution was found: "warm simplex", "cold simplex", "interior point",
-    # "interior point after warm stall" (route highs), or the route's solver
+    # "interior point after warm stall" / "... after cold stall" (route highs),
+    # or the route's solver
     method: str = ""
 
     @classmethod
@@ -233,7 +258,7 @@ class LPSolver:
             cold.setup_time_s = res.setup_time_s  # t0 is before the warm attempt, which is solve time
             cold.iterations += res.iterations
             cold.status = cold.status if cold.ok else f"{res.status}, then interior point: {cold.status}"
-            cold.method = "interior point after warm stall"
+            cold.method = f"interior point after {res.method.split()[0]} stall"  # warm or cold simplex
             return cold
         except SOLVER_ERRORS as err:
             return SolveResult.from_error(err, time.perf_counter() - t0)
@@ -282,9 +307,13 @@ class LPSolver:
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
             h.setOptionValue("simplex_dual_edge_weight_strategy", EDGE_WEIGHTS[self.settings.dual_edge_weight])
             method = "warm simplex" if has_basis else "cold simplex"
-        # HiGHS counts iterations per run. Only a start from a basis has a budget:
-        # a cold solve has nothing better to give way to.
-        h.setOptionValue("simplex_iteration_limit", int(self.warm_iteration_limit if has_basis else MAX_ITERATIONS))
+        # HiGHS counts iterations per run. Only the simplex has a budget (from a
+        # basis or cold): the interior point has nothing to give way to.
+        if method == "interior point":
+            budget = MAX_ITERATIONS
+        else:
+            budget = self.warm_iteration_limit if has_basis else cold_budget(self.settings, self._n)
+        h.setOptionValue("simplex_iteration_limit", int(budget))
         # HiGHS measures time_limit against the instance's total run time, which
         # keeps growing across warm re-solves: give each solve its own budget.
         h.setOptionValue("time_limit", float(h.getRunTime() + limit))
