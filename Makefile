@@ -44,9 +44,10 @@ lint: setup
 test: lint
 	$(BIN)/python -m pytest -q tests
 
-# the model core and the coordinator without ROS, other processes or long runs (under a minute)
+# the model core and the coordinator without ROS, other processes or long runs (under a minute; two workers:
+# these tests share nothing and time nothing)
 test-fast: lint
-	$(BIN)/python -m pytest -q -m "not ros and not process and not slow" tests
+	$(BIN)/python -m pytest -q -n 2 -m "not ros and not process and not slow" tests
 
 clean:
 	rm -rf $(VENV) $(OUT) build install log

@@ -20,11 +20,16 @@ def network_file(tmp_path):
 
 
 @pytest.mark.slow
-def test_mfd_sumo_writes_the_experiment_table_figures_and_a_gui_configuration(tmp_path, network_file):
+def test_mfd_sumo_writes_the_experiment_table_figures_and_a_gui_configuration(tmp_path, network_file, capsys):
     out = tmp_path / "out"
     rc = main(["--network", str(network_file), "--scenarios", "short", "--strategies", "proposed,none",
                "--block", "2", "--spacing", "150", "--horizon", "10", "--jobs", "1", "--out", str(out)])
     assert rc == 0
+    shown = capsys.readouterr()
+    # progress as runs complete: what runs where, then a line per finished run
+    assert "2 SUMO run(s), 1 at a time" in shown.err and "on the MFD plant" in shown.err
+    done = [line for line in (shown.out + shown.err).splitlines() if "steps, avg total" in line]
+    assert len(done) == 4 and all(line.startswith(("short/proposed", "short/none")) for line in done), done
     with open(out / "metrics.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0] == COLUMNS

@@ -135,6 +135,22 @@ def world(net: Network, spec: RunSpec):
     return plant, observe
 
 
+def step_progress(report):
+    """`run`'s `on_step` that sends each step's progress (and its solve time, if it solved) to `report`."""
+
+    def on_step(rec, st):
+        solved = st is not None and st.source not in ("plan", "after-plan")
+        report(
+            "step",
+            step=rec.step,
+            solved=solved,
+            solve_time_s=(st.solve_time_s + st.setup_time_s) if solved else None,
+            source=st.source if st is not None else "default",
+        )
+
+    return on_step
+
+
 def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     """Run one spec to the end on the plant; `report(event, **data)` gets progress."""
     report = report or (lambda *a, **k: None)
@@ -145,16 +161,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     solver = solver_settings_of(spec)
     limit = step_limit(net, spec)
     report("start", total=limit)
-
-    def on_step(rec, st):
-        solved = st.source not in ("plan", "after-plan")
-        report(
-            "step",
-            step=rec.step,
-            solved=solved,
-            solve_time_s=(st.solve_time_s + st.setup_time_s) if solved else None,
-            source=st.source,
-        )
+    on_step = step_progress(report)
 
     t0 = time.perf_counter()
     if spec.mode in ("mpc", "mpc-lp"):

@@ -3,7 +3,8 @@
     mfd-sumo [--network PATH] [--scenarios heavy] [--strategies proposed,wdm,none]
              [--calibrate LEVELS] [--steps K] [--horizon H] [--control-period M]
              [--solver ROUTE] [--time-limit S] [--seed S] [--jobs N]
-             [--block B] [--spacing M] [--lanes N] [--speed MPS] [--no-mfd] [--no-figures] --out DIR
+             [--block B] [--spacing M] [--lanes N] [--speed MPS] [--no-mfd] [--no-figures]
+             [--no-progress] --out DIR
 
 Writes to DIR: `metrics.csv` / `.json` / `.md` with `mfd-experiment`'s columns (mode "sumo"
 for the SUMO runs, "mpc" for the same strategies on the MFD plant), `runs/*.npz`,
@@ -18,10 +19,9 @@ Exit status: 0 done, 1 a run failed, 2 bad options or network file.  See docs/su
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
-import traceback
-from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -40,8 +40,8 @@ from mfd_coordinator.experiments.outputs import (
     write_json,
     write_metrics,
 )
-from mfd_coordinator.experiments.runs import RunSpec, failed_output, seed_everything
-from mfd_coordinator.experiments.sumo_runs import NO_CONTROL, execute_mfd_run, execute_sumo_run
+from mfd_coordinator.experiments.runs import RunSpec, run_all, seed_everything
+from mfd_coordinator.experiments.sumo_runs import NO_CONTROL, SumoRuns, mfd_runs
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
 from mfd_coordinator.lp.solvers import ROUTES
 from mfd_sim.network import ConfigError, load_network, packaged_config
@@ -81,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speed", type=positive_float, default=13.89, metavar="MPS", help="speed limit, m/s (13.89)")
     ap.add_argument("--no-mfd", action="store_true", help="skip the same runs on the MFD plant")
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars (runs and steps, on stderr)")
     ap.add_argument("--out", required=True, metavar="DIR", help="output directory (created; files in it replaced)")
     return ap
 
@@ -93,13 +94,6 @@ def _levels(text: str) -> list[float]:
     if not levels or any(not x > 0 for x in levels):
         raise argparse.ArgumentTypeError(f"need positive demand multiples, got {text!r}")
     return levels
-
-
-def _sumo_worker(scn, spec):
-    try:
-        return execute_sumo_run(scn, spec)
-    except Exception as err:  # a failed run is a row with its error, the others go on
-        return failed_output(spec, err, traceback.format_exc())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,15 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     specs = [RunSpec(sc, st, "sumo", args.horizon, args.control_period, args.solver, args.time_limit, args.steps,
                      args.seed) for sc in args.scenarios for st in args.strategies]
     jobs = args.jobs or min(usable_cpus(), len(specs))
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs) as pool:
-            outputs = list(pool.map(_sumo_worker, [scenarios[s.scenario] for s in specs], specs))
-    else:
-        outputs = [_sumo_worker(scenarios[s.scenario], s) for s in specs]
+    progress = not args.no_progress
+    if progress:
+        print(f"mfd-sumo: {len(specs)} SUMO run(s), {jobs} at a time", file=sys.stderr)
+    outputs = run_all(net, specs, jobs=jobs, progress=progress, execute=SumoRuns(scenarios))
     mfd = []
     if not args.no_mfd:
-        mfd = [execute_mfd_run(net, RunSpec(s.scenario, s.strategy, "mpc", args.horizon, args.control_period,
-                                            args.solver, args.time_limit, args.steps, args.seed)) for s in specs]
+        if progress:
+            print(f"mfd-sumo: the same {len(specs)} run(s) on the MFD plant", file=sys.stderr)
+        mfd_specs = [dataclasses.replace(s, mode="mpc") for s in specs]
+        mfd = run_all(net, mfd_specs, jobs=jobs, progress=progress, execute=mfd_runs)
     for o in outputs + mfd:
         if o.trajectory is not None:
             save_trajectory(out / "runs" / f"{o.row['mode']}__{o.spec.scenario}__{o.spec.strategy}.npz", o.trajectory)
@@ -183,10 +178,10 @@ def main(argv: list[str] | None = None) -> int:
 
         for sc in args.scenarios:
             sumo_runs = {o.spec.strategy: o.trajectory for o in outputs if o.spec.scenario == sc and o.trajectory}
-            mfd_runs = {o.spec.strategy: o.trajectory for o in mfd if o.spec.scenario == sc and o.trajectory}
+            mfd_trajectories = {o.spec.strategy: o.trajectory for o in mfd if o.spec.scenario == sc and o.trajectory}
             if sumo_runs:
                 travel_times_figure(out / f"sumo_travel_times_{sc}.png", sc, sumo_runs)
-                accumulation_figure(out / f"sumo_accumulation_{sc}.png", net, sc, sumo_runs, mfd_runs)
+                accumulation_figure(out / f"sumo_accumulation_{sc}.png", net, sc, sumo_runs, mfd_trajectories)
     failed = [o for o in outputs + mfd if o.error]
     info["finished_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     info["wall_time_s"] = time.perf_counter() - t0

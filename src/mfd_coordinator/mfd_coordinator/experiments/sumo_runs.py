@@ -9,12 +9,22 @@ default command, with no coordinator (no control).
 from __future__ import annotations
 
 import time
+import traceback
+from dataclasses import dataclass
 
 import numpy as np
 
 from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
 from mfd_coordinator.experiments.outputs import FAILED_SOURCES, tracking_columns
-from mfd_coordinator.experiments.runs import RunOutput, RunSpec, solver_settings_of, step_arrays, step_limit
+from mfd_coordinator.experiments.runs import (
+    RunOutput,
+    RunSpec,
+    failed_output,
+    solver_settings_of,
+    step_arrays,
+    step_limit,
+    step_progress,
+)
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_sim.metrics import trajectory_arrays
 from mfd_sim.plant import Plant
@@ -40,7 +50,7 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
     t0 = time.perf_counter()
     with SumoPlant(scn, seed=spec.seed) as plant:
         decide = controller(coord, scn.scenario) if coord is not None else None
-        trace = run(plant, decide, limit, on_step=lambda rec, st: report("step", step=rec.step))
+        trace = run(plant, decide, limit, on_step=step_progress(report))
         vehicles = list(plant.vehicles.values())
         counts = dict(plant.counts)
     wall = time.perf_counter() - t0
@@ -57,18 +67,47 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
     return RunOutput(spec, row, traj, extra={"counts": counts})
 
 
-def execute_mfd_run(net, spec: RunSpec) -> RunOutput:
+def execute_mfd_run(net, spec: RunSpec, report=None) -> RunOutput:
     """The same strategy on the MFD plant (mode "mpc"; "none": the plant's default command)."""
+    report = report or (lambda *a, **k: None)
     scenario = net.scenario(spec.scenario)
     horizon = int(spec.horizon or DEFAULT_HORIZON)
     coord = None
     if spec.strategy != NO_CONTROL:
         coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), solver_settings_of(spec),
                             spec.control_period)
+    limit = step_limit(net, spec)
+    report("start", total=limit)
     t0 = time.perf_counter()
-    trace = run(Plant(net, scenario), controller(coord, scenario) if coord is not None else None, step_limit(net, spec))
+    trace = run(Plant(net, scenario), controller(coord, scenario) if coord is not None else None, limit,
+                step_progress(report))
     row, traj = row_and_trajectory(net, scenario, spec, "mpc", trace, coord, time.perf_counter() - t0, {})
+    report("done")
     return RunOutput(spec, row, traj)
+
+
+@dataclass(frozen=True)
+class SumoRuns:
+    """`run_all`'s `execute` for SUMO: a spec on a fresh SUMO run of its scenario's files.
+
+    A run that raises comes back as a failed row, so the others go on.
+    """
+
+    scenarios: dict  # scenario name -> SumoScenario
+
+    def __call__(self, net, spec: RunSpec, report=None) -> RunOutput:
+        try:
+            return execute_sumo_run(self.scenarios[spec.scenario], spec, report)
+        except Exception as err:  # noqa: BLE001 -- one failed run must not stop the others
+            return failed_output(spec, err, traceback.format_exc())
+
+
+def mfd_runs(net, spec: RunSpec, report=None) -> RunOutput:
+    """`run_all`'s `execute` for the same strategies on the MFD plant."""
+    try:
+        return execute_mfd_run(net, spec, report)
+    except Exception as err:  # noqa: BLE001 -- one failed run must not stop the others
+        return failed_output(spec, err, traceback.format_exc())
 
 
 def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wall: float, extra: dict):
