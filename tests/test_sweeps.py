@@ -122,6 +122,47 @@ def test_a_sweep_resumes_where_it_stopped(config, local_sweep, tmp_path, capsys)
     assert "already in" not in capsys.readouterr().err
 
 
+def _config_with(tmp_path, uncertainty: dict):
+    import yaml
+
+    d = tiny_dict()
+    d["scenarios"]["heavy"]["uncertainty"] = uncertainty
+    path = tmp_path / "noisy.yaml"
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    return path
+
+
+def test_sources_set_in_the_network_file_give_the_command_lines_sweep(local_sweep, tmp_path):
+    import json
+
+    base = ["--scenarios", "heavy", "--strategies", "proposed,sp", "--horizon", "6", "--replications", "2",
+            "--seed", "11", "--no-progress", "--jobs", "1"]
+    # the file alone
+    cfg = _config_with(tmp_path, {"demand_noise": "poisson", "forecast_cv": 0.1})
+    assert cli.main(["--config", str(cfg), *base, "--out", str(tmp_path / "file")]) == 0
+    assert model_table(tmp_path / "file") == model_table(local_sweep)
+    info = json.loads((tmp_path / "file" / "run_info.json").read_text())
+    assert info["options"]["uncertainty"]["heavy"]["demand_noise"] == "poisson"
+    # the command line over the file: its forecast noise replaces the file's, the file's demand noise stays
+    cfg = _config_with(tmp_path, {"demand_noise": "poisson", "forecast_cv": 0.5})
+    assert cli.main(["--config", str(cfg), *base, "--forecast-cv", "0.1", "--out", str(tmp_path / "both")]) == 0
+    assert model_table(tmp_path / "both") == model_table(local_sweep)
+
+
+def test_a_bad_or_clashing_source_names_the_file_field_and_the_option(tmp_path, capsys):
+    base = ["--scenarios", "heavy", "--strategies", "proposed", "--no-progress", "--max-steps", "2"]
+    # a file whose sources are invalid alone is refused as it loads, naming the file and the field
+    cfg = _config_with(tmp_path, {"demand_cv": 0.2})  # valid only with lognormal demand noise
+    assert cli.main(["--config", str(cfg), *base, "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "noisy.yaml: scenarios.heavy.uncertainty.demand_cv: only with demand_noise 'lognormal'" in err
+    # a valid file and a command line that clash: the file's field, and the option it clashes with
+    cfg = _config_with(tmp_path, {"demand_noise": "lognormal", "demand_cv": 0.2})
+    assert cli.main(["--config", str(cfg), *base, "--demand-noise", "poisson", "--out", str(tmp_path / "b")]) == 2
+    assert ("scenarios.heavy.uncertainty.demand_cv: only with demand_noise 'lognormal' (with --demand-noise)"
+            in capsys.readouterr().err)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--demand-cv", "0.2"], "--demand-cv: only with demand_noise 'lognormal'"),
     (["--mode", "mpc-lp"], "--mode mpc-lp: the LP's own model has no uncertainty"),

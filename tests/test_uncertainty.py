@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -27,14 +28,47 @@ NET = load_network()
 HEAVY = NET.scenario("heavy")
 
 
-def small_net():
+def small_net(**uncertainty):
+    return network_from_dict(small_net_dict(**uncertainty))
+
+
+def small_net_dict(**uncertainty):
     d = grid_network_dict(2, 2, origins=[1], destinations=[4])
     d.update(name="tiny2x2", sampling_time_s=60, max_run_min=40)
     d["region_defaults"].update(chargers=5, queue=3)
     d["groups"] = [{"name": "g0", "charging_steps": 0, "share": 0.8}, {"name": "ev", "charging_steps": 3, "share": 0.2}]
     d["scenarios"] = {"s": {"ramp_up_end_min": 5, "plateau_end_min": 10, "end_min": 15, "mean_veh_per_h": 1500}}
+    if uncertainty:
+        d["scenarios"]["s"]["uncertainty"] = uncertainty
     d["default_scenario"] = "s"
-    return network_from_dict(d)
+    return d
+
+
+def test_a_scenario_of_the_network_file_sets_sources_and_the_command_line_wins():
+    assert small_net().scenario("s").uncertainty == {} and not Uncertainty.of_scenario(small_net().scenario("s")).active
+    sc = small_net(demand_noise="lognormal", demand_cv=0.2, mfd_scale=[0.9, 1.0, 1.1]).scenario("s")
+    assert sc.uncertainty == {"demand_noise": "lognormal", "demand_cv": 0.2, "mfd_scale": (0.9, 1.0, 1.1)}
+    assert Uncertainty.of_scenario(sc) == Uncertainty(demand_noise="lognormal", demand_cv=0.2,
+                                                      mfd_scale=(0.9, 1.0, 1.1))
+    # a setting given on top replaces the file's, the others stay
+    assert Uncertainty.of_scenario(sc, demand_cv=0.05, forecast_bias=0.1) == Uncertainty(
+        demand_noise="lognormal", demand_cv=0.05, mfd_scale=(0.9, 1.0, 1.1), forecast_bias=0.1)
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"demand_cv": 0.2}, "scenarios.s.uncertainty.demand_cv: only with demand_noise 'lognormal'"),
+    ({"forecast_cv": -1.0}, "scenarios.s.uncertainty.forecast_cv: must be a finite number >= 0"),
+    ({"demand_noise": "gauss"}, "scenarios.s.uncertainty.demand_noise"),
+    ({"mfd_scale": [1.0, 1.0]}, "scenarios.s.uncertainty.mfd_scale"),
+    ({"demand_nois": "poisson"}, "scenarios.s.uncertainty.demand_nois: not a source setting"),  # misspelt
+    ({"forecast_cv": "0.1"}, "scenarios.s.uncertainty.forecast_cv: must be a number, got '0.1'"),
+    ({"mfd_scale": ["a", 1, 1]}, "scenarios.s.uncertainty.mfd_scale: three factors > 0"),
+])
+def test_a_bad_source_in_the_network_file_is_refused_naming_it(entry, message):
+    from mfd_sim.network import ConfigError
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        network_from_dict(small_net_dict(**entry))
 
 
 def test_off_by_default_and_bad_settings_name_the_field():

@@ -77,6 +77,8 @@ class ScenarioEntry(_Strict):
     end_min: float = Field(gt=0)
     mean_veh_per_h: float = Field(ge=0, description="mean total demand over [0, end_min]")
     od_split: Literal["uniform"] | list[list[float]] = "uniform"
+    # the scenario's sources of uncertainty, by `mfd_sim.uncertainty.Uncertainty`'s names (it checks them)
+    uncertainty: dict[str, Any] | None = None
 
     @model_validator(mode="after")
     def _times_ordered(self) -> "ScenarioEntry":
@@ -109,6 +111,9 @@ class Scenario:
     end_min: float
     mean_veh_per_h: float
     od_split: np.ndarray  # (O, D), sums to 1
+    # the sources of uncertainty the file sets for it (`Uncertainty` keyword arguments;
+    # empty: none, the deterministic run); a command line's settings go on top
+    uncertainty: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -307,8 +312,20 @@ def network_from_dict(data: dict[str, Any], source: str = "network") -> Network:
                 fail(f"scenarios.{name}.od_split: shares must be non-negative")
             if abs(split.sum() - 1.0) > 1e-9:
                 fail(f"scenarios.{name}.od_split: shares must sum to 1 (they sum to {split.sum():.6g})")
+        uncertainty = dict(sc.uncertainty or {})
+        if uncertainty:
+            from .uncertainty import SETTINGS, Uncertainty  # it builds on this module
+
+            unknown = sorted(set(uncertainty) - set(SETTINGS))
+            if unknown:
+                fail(f"scenarios.{name}.uncertainty.{unknown[0]}: not a source setting (one of {', '.join(SETTINGS)})")
+            try:
+                checked = Uncertainty(**uncertainty)
+            except ValueError as err:
+                fail(f"scenarios.{name}.uncertainty.{err}")
+            uncertainty = {k: getattr(checked, k) for k in uncertainty}  # as checked: mfd_scale a tuple
         scenarios[name] = Scenario(
-            name, sc.ramp_up_end_min, sc.plateau_end_min, sc.end_min, sc.mean_veh_per_h, split
+            name, sc.ramp_up_end_min, sc.plateau_end_min, sc.end_min, sc.mean_veh_per_h, split, uncertainty
         )
     default = spec.default_scenario or next(iter(spec.scenarios))
     if default not in scenarios:

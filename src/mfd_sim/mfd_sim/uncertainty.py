@@ -23,6 +23,10 @@ negative: ``exp(s z - s^2 / 2)``, ``s^2 = ln(1 + cv^2)``, ``z ~ N(0, 1)``):
   count in the network, the buffers and the queues (not the chargers, whose
   stations know them) times a factor of that relative noise.
 
+Each setting can come from the network file (a scenario's ``uncertainty:``
+mapping, `Scenario.uncertainty`) or from the command line, which wins
+(`Uncertainty.of_scenario`).
+
 Seeds: every draw comes from ``numpy.random.default_rng([seed, replication,
 source, step])`` (the run-long MFD draw without a step), one stream per
 source.  So a draw depends only on the base seed, the replication and the
@@ -60,6 +64,14 @@ class Uncertainty:
     measurement_cv: float = 0.0
 
     def __post_init__(self):
+        for name in ("demand_cv", "forecast_bias", "forecast_cv", "mfd_region_cv", "mfd_scatter_cv", "measurement_cv"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{name}: must be a number, got {value!r}")
+        if not isinstance(self.mfd_scale, (tuple, list)) or not all(
+                isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                for v in self.mfd_scale):
+            raise ValueError(f"mfd_scale: three factors > 0 (q_c, rho_c, rho_J), got {self.mfd_scale!r}")
         if self.demand_noise not in DEMAND_NOISES:
             raise ValueError(f"demand_noise: {self.demand_noise!r} (one of {', '.join(DEMAND_NOISES)})")
         if self.demand_noise != "lognormal" and self.demand_cv != 0:
@@ -90,6 +102,14 @@ class Uncertainty:
 
     def as_dict(self) -> dict:
         return {**dataclasses.asdict(self), "mfd_scale": list(self.mfd_scale)}
+
+    @classmethod
+    def of_scenario(cls, scenario: Scenario, **overrides) -> "Uncertainty":
+        """The sources the network file sets for `scenario`, with `overrides` (a command line's) on top."""
+        return cls(**{**scenario.uncertainty, **overrides})
+
+
+SETTINGS = tuple(f.name for f in dataclasses.fields(Uncertainty))  # every source's setting, by name
 
 
 def stream(seed: int, replication: int, source: int, *more: int) -> np.random.Generator:

@@ -54,6 +54,7 @@ from mfd_coordinator.lp.problem import CLEARANCE, DEFAULT_HORIZON, STRATEGIES, P
 from mfd_coordinator.lp.solvers import CROSSOVER, ROUTES, SolverSettings
 from mfd_sim.network import ConfigError, load_network, packaged_config
 from mfd_sim.uncertainty import DEMAND_NOISES, Uncertainty
+from mfd_sim.uncertainty import SETTINGS as UNCERTAINTY_SETTINGS
 
 DEFAULT_CONTROL_PERIOD = 1
 
@@ -177,24 +178,26 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--replications", type=positive_int, default=1, metavar="N",
                     help="run every (scenario, strategy) N times, replication k with the draws of seed (S, k), the "
                     "same for every strategy; writes summary.csv / summary.md / paired.csv and spread.png (default 1)")
-    unc = ap.add_argument_group("uncertainty (all off by default; docs/experiments.md, mfd_sim/uncertainty.py)")
-    unc.add_argument("--demand-noise", choices=DEMAND_NOISES, default="none",
+    unc = ap.add_argument_group(
+        "uncertainty (all off unless the network file's scenario sets them, which these override; "
+        "docs/experiments.md, mfd_sim/uncertainty.py)")
+    unc.add_argument("--demand-noise", choices=DEMAND_NOISES,
                      help="arrivals per step and (o, d, l): Poisson counts around the profile, or the profile times a "
                      "lognormal factor of relative noise --demand-cv (default none)")
-    unc.add_argument("--demand-cv", type=_cv, default=0.0, metavar="CV",
+    unc.add_argument("--demand-cv", type=_cv, metavar="CV",
                      help="--demand-noise lognormal: its relative noise")
-    unc.add_argument("--forecast-bias", type=float, default=0.0, metavar="B",
+    unc.add_argument("--forecast-bias", type=float, metavar="B",
                      help="the coordinator's forecast is the profile times (1 + B) (default 0)")
-    unc.add_argument("--forecast-cv", type=_cv, default=0.0, metavar="CV",
+    unc.add_argument("--forecast-cv", type=_cv, metavar="CV",
                      help="relative forecast noise one step ahead, growing with the square root of the lead "
                      "(default 0)")
-    unc.add_argument("--mfd-scale", type=_scale, default=(1.0, 1.0, 1.0), metavar="Q,C,J",
+    unc.add_argument("--mfd-scale", type=_scale, metavar="Q,C,J",
                      help="the plant's MFD: q_c, rho_c and rho_J times these factors (default 1,1,1)")
-    unc.add_argument("--mfd-region-cv", type=_cv, default=0.0, metavar="CV",
+    unc.add_argument("--mfd-region-cv", type=_cv, metavar="CV",
                      help="the plant's q_c per region times a factor of this relative noise, drawn once a run")
-    unc.add_argument("--mfd-scatter-cv", type=_cv, default=0.0, metavar="CV",
+    unc.add_argument("--mfd-scatter-cv", type=_cv, metavar="CV",
                      help="each step, each region's MFD outflow scattered around the curve by this relative noise")
-    unc.add_argument("--measurement-cv", type=_cv, default=0.0, metavar="CV",
+    unc.add_argument("--measurement-cv", type=_cv, metavar="CV",
                      help="relative noise on the vehicle counts of the state the coordinator receives")
     ap.add_argument("--executor", choices=EXECUTORS, default="local",
                     help="local: worker processes (--jobs); dask: a Dask cluster, --scheduler's or a LocalCluster "
@@ -226,18 +229,29 @@ def _resolve(args) -> tuple:
     if args.mode.startswith("mpc") and args.control_period > plan_steps:
         raise UsageError(f"--control-period: {args.control_period} steps, more than the LP's {plan_steps} one-step "
                          "stages (--fine-steps): a held plan executes only one-step stages")
-    try:
-        uncertainty = Uncertainty(args.demand_noise, args.demand_cv, args.forecast_bias, args.forecast_cv,
-                                  args.mfd_scale, args.mfd_region_cv, args.mfd_scatter_cv, args.measurement_cv)
-    except ValueError as err:
-        raise UsageError(f"--{str(err).split(':')[0].replace('_', '-')}: {str(err).partition(': ')[2]}") from None
-    if uncertainty.active and args.mode.endswith("-lp"):
-        raise UsageError(f"--mode {args.mode}: the LP's own model has no uncertainty (use mpc or open-loop)")
-    if uncertainty.active and args.seed < 0:
-        raise UsageError(f"--seed: must be >= 0 with uncertainty (it seeds the draws), got {args.seed}")
+    uncertainty = {sc: _uncertainty(args, net.scenario(sc)) for sc in scenarios}
+    if any(u.active for u in uncertainty.values()):
+        if args.mode.endswith("-lp"):
+            raise UsageError(f"--mode {args.mode}: the LP's own model has no uncertainty (use mpc or open-loop)")
+        if args.seed < 0:
+            raise UsageError(f"--seed: must be >= 0 with uncertainty (it seeds the draws), got {args.seed}")
     if args.scheduler and args.executor != "dask":
         raise UsageError("--scheduler: only with --executor dask")
     return config_path, net, scenarios, uncertainty
+
+
+def _uncertainty(args, scenario) -> Uncertainty:
+    """The scenario's sources of uncertainty from the network file, those given on the command line on top."""
+    given = {name: getattr(args, name) for name in UNCERTAINTY_SETTINGS if getattr(args, name) is not None}
+    try:
+        return Uncertainty.of_scenario(scenario, **given)
+    except ValueError as err:
+        name, _, reason = str(err).partition(": ")
+        if name in given:
+            raise UsageError(f"--{name.replace('_', '-')}: {reason}") from None
+        # the file's settings are valid alone (load_network checks them): the clash is with the command line's
+        flags = ", ".join(f"--{k.replace('_', '-')}" for k in given)
+        raise UsageError(f"scenarios.{scenario.name}.uncertainty.{name}: {reason} (with {flags})") from None
 
 
 def saved_outputs(out: Path, specs: list[RunSpec], fingerprint: str) -> dict[str, RunOutput]:
@@ -278,8 +292,8 @@ def main(argv: list[str] | None = None) -> int:
     reps = [None] if args.replications == 1 else list(range(args.replications))
     specs = [
         RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps,
-                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep, uncertainty,
-                args.crossover, args.terminal_clearance)
+                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep,
+                uncertainty[sc], args.crossover, args.terminal_clearance)
         for sc in scenarios
         for st in args.strategies
         for rep in reps
@@ -313,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             "seed": args.seed,
             "max_steps": args.max_steps,
             "replications": args.replications,
-            "uncertainty": uncertainty.as_dict(),
+            "uncertainty": {sc: u.as_dict() for sc, u in uncertainty.items()},  # per scenario
             "executor": args.executor,
             "scheduler": args.scheduler,
         },
