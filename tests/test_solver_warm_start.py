@@ -104,8 +104,8 @@ def test_the_cold_budget_lets_an_empty_network_run_through_and_stops_a_loaded_on
     # one iteration per variable, at least 5000: from the empty network the cold
     # dual simplex took 12,567 (16 regions, H = 20) and 212,762 (144 regions)
     # iterations, from the loaded one at step 30 77,704 (16 regions)
-    assert cold_budget(auto, 27_920) == 27_920 and 12_567 < 27_920 < 77_704
-    assert cold_budget(auto, 517_600) == 517_600 > 212_762
+    assert cold_budget(auto, 27_920) == 27_920
+    assert cold_budget(auto, 517_600) == 517_600
     assert cold_budget(auto, 1000) == 5000
     assert cold_budget(SolverSettings(cold_iteration_limit=7), 517_600) == 7
 

@@ -65,12 +65,9 @@ class Uncertainty:
 
     def __post_init__(self):
         for name in ("demand_cv", "forecast_bias", "forecast_cv", "mfd_region_cv", "mfd_scatter_cv", "measurement_cv"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise ValueError(f"{name}: must be a number, got {value!r}")
-        if not isinstance(self.mfd_scale, (tuple, list)) or not all(
-                isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
-                for v in self.mfd_scale):
+            if not _is_number(getattr(self, name)):
+                raise ValueError(f"{name}: must be a number, got {getattr(self, name)!r}")
+        if not isinstance(self.mfd_scale, (tuple, list)) or not all(map(_is_number, self.mfd_scale)):
             raise ValueError(f"mfd_scale: three factors > 0 (q_c, rho_c, rho_J), got {self.mfd_scale!r}")
         if self.demand_noise not in DEMAND_NOISES:
             raise ValueError(f"demand_noise: {self.demand_noise!r} (one of {', '.join(DEMAND_NOISES)})")
@@ -110,6 +107,11 @@ class Uncertainty:
 
 
 SETTINGS = tuple(f.name for f in dataclasses.fields(Uncertainty))  # every source's setting, by name
+
+
+def _is_number(value) -> bool:
+    # a network file's value arrives as YAML made it: a string or a bool is no number here
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def stream(seed: int, replication: int, source: int, *more: int) -> np.random.Generator:
