@@ -55,3 +55,20 @@ def test_bad_options_name_the_option(tmp_path, network_file, capsys):
     assert main(["--network", str(network_file), "--block", "1", "--scenarios", "short", "--out",
                  str(tmp_path)]) == 2
     assert "layout.block" in capsys.readouterr().err
+
+
+def test_calibration_steps_cut_every_calibration_run(tmp_path, network_file, capsys):
+    import json
+
+    out = tmp_path / "out"
+    rc = main(["--network", str(network_file), "--scenarios", "short", "--strategies", "none", "--calibrate", "1,2",
+               "--calibration-steps", "12", "--steps", "2", "--block", "2", "--spacing", "150", "--speed", "8.33",
+               "--jobs", "1",
+               "--no-mfd", "--no-figures", "--no-progress", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    cal = json.loads((out / "run_info.json").read_text())["calibration"]
+    assert cal["max_steps"] == 12 and cal["steps"] == [12, 12]
+    assert (out / "calibration" / "calibrated.yaml").is_file()
+    with pytest.raises(SystemExit) as exit_:
+        main(["--network", str(network_file), "--calibration-steps", "0", "--out", str(tmp_path)])
+    assert exit_.value.code == 2 and "--calibration-steps" in capsys.readouterr().err

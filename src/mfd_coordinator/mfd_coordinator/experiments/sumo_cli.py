@@ -1,7 +1,7 @@
 """`mfd-sumo`: the coordinator in closed loop on a SUMO microsimulation of the network.
 
     mfd-sumo [--network PATH] [--scenarios heavy] [--strategies proposed,wdm,none]
-             [--calibrate LEVELS] [--steps K] [--horizon H] [--control-period M]
+             [--calibrate LEVELS] [--calibration-steps K] [--steps K] [--horizon H] [--control-period M]
              [--solver ROUTE] [--time-limit S] [--seed S] [--jobs N]
              [--block B] [--spacing M] [--lanes N] [--speed MPS] [--no-mfd] [--no-figures]
              [--no-progress] --out DIR
@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--calibrate", type=_levels, metavar="LEVELS",
                     help="first fit an MFD per region from uncontrolled SUMO runs at these multiples of the first "
                     "scenario's demand (e.g. 0.25,0.5,0.75,1), and run on the fitted network file")
+    ap.add_argument("--calibration-steps", type=positive_int, metavar="K",
+                    help="stop every calibration run after K steps (default: when every vehicle has exited, at most "
+                    "max_run_min); past capacity a jammed SUMO run costs seconds per step, and the windows after the "
+                    "demand ends add little to the fit")
     ap.add_argument("--steps", type=positive_int, metavar="K",
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
     ap.add_argument("--horizon", type=positive_int, metavar="H", default=DEFAULT_HORIZON,
@@ -133,9 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.calibrate:
         print(f"mfd-sumo: calibrating at {args.calibrate} x {args.scenarios[0]} demand", file=sys.stderr)
         cal = calibrate(net, args.scenarios[0], out / "calibration", args.calibrate, layout, args.seed,
+                        max_steps=args.calibration_steps,
                         progress=lambda r: print(f"  level {r.scale:g}: {r.steps} steps, {r.wall_s:.0f} s",
                                                  file=sys.stderr))
-        info["calibration"] = {"levels": args.calibrate, "notes": cal.notes,
+        info["calibration"] = {"levels": args.calibrate, "max_steps": args.calibration_steps, "notes": cal.notes,
                                "wall_s": [r.wall_s for r in cal.levels], "steps": [r.steps for r in cal.levels]}
         if not args.no_figures:
             calibration_figure(out / "calibration.png", cal)
