@@ -97,6 +97,57 @@ def test_session_forecast_noise_is_seeded_and_off_by_default():
     assert (noisy[0] >= 0).all()
 
 
+SOURCES = {"demand_noise": "poisson", "mfd_scale": [0.9, 1.0, 1.0], "mfd_region_cv": 0.1, "forecast_bias": 0.2,
+           "forecast_cv": 0.1, "measurement_cv": 0.1}
+
+
+def test_session_draws_the_scenario_uncertainty_as_mfd_experiment_does():
+    import dataclasses
+
+    from mfd_sim.uncertainty import Observation, UncertainPlant, Uncertainty
+
+    sc = dataclasses.replace(NET.scenario("heavy"), uncertainty=SOURCES)
+    unc = Uncertainty(**SOURCES)
+    sess = SimSession(NET, sc, forecast_steps=8, seed=3, replication=2)
+    ref = UncertainPlant(NET, sc, unc, 3, 2)  # mfd-experiment's plant of replication 2 of seed 3
+    seen = Observation(NET, unc, 3, 2)  # and its coordinator's view
+    assert sess.ignored_sources == ()
+    for _ in range(25):
+        state = decode_state(sess.state_text(), DIMS)
+        expected = seen.state(ref.state)
+        np.testing.assert_allclose(state.n, expected.n, rtol=1e-12)
+        np.testing.assert_allclose(state.buffer, expected.buffer, rtol=1e-12)
+        # the controller's forecast (H = 5 steps) is the head of the published one (8 steps), draw for draw
+        published = decode_forecast(sess.forecast_text(), DIMS).demand
+        k = ref.state.step
+        np.testing.assert_allclose(published[:H], seen.forecast(k, demand_series(NET, sc, k, H)), rtol=1e-12)
+        sess.advance()
+        ref.step(None)
+        assert_states_equal(sess.plant.state, ref.state, atol=0.0)
+    exact = sess.plant.state
+    assert not np.allclose(decode_state(sess.state_text(), DIMS).n, exact.n)  # the measurement is noisy
+    assert exact.requested != pytest.approx(demand_series(NET, sc, 0, 25).sum())  # Poisson counts, not the profile
+
+
+def test_session_without_uncertainty_publishes_the_exact_state_and_a_sumo_like_plant_ignores_plant_sources():
+    import dataclasses
+
+    from mfd_sim.plant import Plant
+
+    sc = NET.scenario("heavy")
+    sess = SimSession(NET, sc)
+    assert not sess.uncertainty.active and sess.observation is None
+    for _ in range(3):
+        sess.advance()
+    assert_states_equal(state_from_msg(decode_state(sess.state_text(), DIMS)), sess.plant.state, atol=0.0)
+    noisy = dataclasses.replace(sc, uncertainty=SOURCES)
+    given = SimSession(NET, noisy, plant=Plant(NET, noisy))  # a plant from outside, as the SUMO bridge
+    assert given.ignored_sources == ("demand_noise", "mfd_scale", "mfd_region_cv")
+    assert given.observation is not None  # the forecast and the measurement still carry their errors
+    with pytest.raises(ValueError, match="replication"):
+        SimSession(NET, noisy, replication=-1)
+
+
 def test_session_falls_back_to_default_and_counts_sources():
     sess = SimSession(NET, NET.scenario(), max_steps=3)
     sess.offer_command(_cmd_text(default_command(NET), 0, until=1))

@@ -72,3 +72,22 @@ def test_calibration_steps_cut_every_calibration_run(tmp_path, network_file, cap
     with pytest.raises(SystemExit) as exit_:
         main(["--network", str(network_file), "--calibration-steps", "0", "--out", str(tmp_path)])
     assert exit_.value.code == 2 and "--calibration-steps" in capsys.readouterr().err
+
+
+def test_scenario_uncertainty_on_sumo_keeps_the_observation_sources_and_names_the_plant_ones(tmp_path, capsys):
+    import json
+
+    data = small_net_dict()
+    data["scenarios"]["short"]["uncertainty"] = {"demand_noise": "poisson", "mfd_region_cv": 0.1,
+                                                 "measurement_cv": 0.1, "forecast_cv": 0.05}
+    path = tmp_path / "noisy.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    rc = main(["--network", str(path), "--scenarios", "short", "--strategies", "proposed", "--steps", "3",
+               "--block", "2", "--spacing", "150", "--horizon", "5", "--jobs", "1", "--no-figures",
+               "--no-progress", "--out", str(out)])
+    assert rc == 0
+    assert "scenario short: the network file's demand_noise, mfd_region_cv not applied" in capsys.readouterr().err
+    applied = json.loads((out / "run_info.json").read_text())["options"]["uncertainty"]["short"]
+    assert (applied["demand_noise"], applied["mfd_region_cv"]) == ("none", 0.0)
+    assert (applied["measurement_cv"], applied["forecast_cv"]) == (0.1, 0.05)

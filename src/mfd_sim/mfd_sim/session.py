@@ -23,6 +23,7 @@ from .model import demand_series
 from .network import Network, Scenario
 from .plant import InvariantViolation, Plant, StepRecord
 from .runner import run_is_over
+from .uncertainty import Observation, UncertainPlant, Uncertainty
 
 
 @dataclass
@@ -43,6 +44,8 @@ class SimSession:
         forecast_noise: float = 0.0,
         seed: int = 0,
         plant=None,
+        uncertainty: Uncertainty | None = None,
+        replication: int = 0,
     ):
         if forecast_steps < 1:
             raise ValueError(f"forecast_steps: need at least 1, got {forecast_steps}")
@@ -51,8 +54,24 @@ class SimSession:
         self.net = net
         self.scenario = scenario
         self.dims = dims_of(net)
-        # any object with the plant's shape (`runner.Steppable`): the SUMO bridge is one
-        self.plant = plant if plant is not None else Plant(net, scenario)
+        # the scenario's own sources (its network file's `uncertainty:`) unless given; drawn as
+        # mfd-experiment draws replication `replication` of `seed` (mfd_sim.uncertainty)
+        self.uncertainty = Uncertainty.of_scenario(scenario) if uncertainty is None else uncertainty
+        if self.uncertainty.active and seed < 0:
+            raise ValueError(f"seed: must be >= 0 with uncertainty (it seeds the draws), got {seed}")
+        if not (isinstance(replication, int) and replication >= 0):
+            raise ValueError(f"replication: must be a whole number >= 0, got {replication!r}")
+        unc = self.uncertainty
+        # any object with the plant's shape (`runner.Steppable`): the SUMO bridge is one, and it is
+        # the world itself: the plant-side sources apply to the MFD plant only (`ignored_sources`)
+        self.ignored_sources: tuple[str, ...] = ()
+        if plant is None:
+            plant = UncertainPlant(net, scenario, unc, seed, replication) if unc.changes_plant else Plant(net, scenario)
+        else:
+            self.ignored_sources = unc.plant_sources()
+        self.plant = plant
+        # what the published state and forecast carry: the measurement and the forecast, with their errors
+        self.observation = Observation(net, unc, seed, replication) if unc.changes_observation else None
         self.limit = net.max_steps if max_steps <= 0 else min(max_steps, net.max_steps)
         self.forecast_steps = forecast_steps
         self.forecast_noise = forecast_noise
@@ -75,10 +94,13 @@ class SimSession:
         return self.step >= self.limit or run_is_over(self.net, self.scenario, self.plant.state)
 
     def state_text(self) -> str:
-        return state_text(self.net, self.plant.state, self.dims)
+        state = self.plant.state if self.observation is None else self.observation.state(self.plant.state)
+        return state_text(self.net, state, self.dims)
 
     def forecast_text(self) -> str:
         demand = demand_series(self.net, self.scenario, self.step, self.forecast_steps)
+        if self.observation is not None:
+            demand = self.observation.forecast(self.step, demand)
         if self.forecast_noise > 0:
             # multiplicative forecast error, clipped at zero: the plant still gets the true demand
             noise = 1.0 + self.forecast_noise * self._rng.standard_normal(demand.shape)

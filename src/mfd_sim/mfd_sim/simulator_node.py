@@ -41,8 +41,10 @@ DESCRIPTION = (
 PARAMS = (
     Param("network_config", "", "network YAML file; empty: the packaged 16-region Manhattan grid"),
     Param("scenario", "", "demand scenario of the network file; empty: its default_scenario"),
-    Param("seed", 0, "seed of the forecast error (forecast_noise) and of the SUMO scenario; the MFD plant itself "
-          "is deterministic", minimum=0),
+    Param("seed", 0, "seed of the scenario's sources of uncertainty (its network file's uncertainty:), of "
+          "forecast_noise and of the SUMO scenario; without them the MFD plant is deterministic", minimum=0),
+    Param("replication", 0, "which replication of the scenario's uncertainty to draw: the same draws as "
+          "mfd-experiment's replication of that number with the same seed", minimum=0),
     Param("plant", "mfd", "mfd: the regional MFD plant; sumo: a SUMO microsimulation of the network "
           "(mfd_sim.sumo, docs/sumo.md)", ("mfd", "sumo")),
     Param("sumo_dir", "", "plant sumo: directory for the generated SUMO files; empty: a new temporary one"),
@@ -95,7 +97,8 @@ class SimulatorNode(Node):
         scenario = net.scenario(p.scenario or None)
         self.plant = self._sumo_plant(net, scenario) if p.plant == "sumo" else None
         self.session = SimSession(
-            net, scenario, p.max_steps, p.forecast_steps, p.forecast_noise, p.seed, plant=self.plant
+            net, scenario, p.max_steps, p.forecast_steps, p.forecast_noise, p.seed, plant=self.plant,
+            replication=p.replication,
         )
         self.finished = False
         self.exit_code = 0
@@ -112,6 +115,14 @@ class SimulatorNode(Node):
             f"network {net.name!r}, scenario {self.session.scenario.name!r}, mode {p.mode}, "
             f"up to {self.session.limit} steps of {net.sampling_time_s:g} s"
         )
+        unc = self.session.uncertainty
+        if unc.active:
+            given = {k: v for k, v in unc.as_dict().items() if k in scenario.uncertainty}
+            self.get_logger().info(f"the scenario's uncertainty, replication {p.replication} of seed {p.seed}: {given}")
+        if self.session.ignored_sources:
+            self.get_logger().warning(
+                f"plant {p.plant}: the scenario's {', '.join(self.session.ignored_sources)} not applied (they change "
+                "the MFD plant; this plant is the world itself)")
 
     def _sumo_plant(self, net, scenario):
         from .sumo.bridge import SumoPlant

@@ -86,8 +86,17 @@ class Uncertainty:
 
     @property
     def changes_plant(self) -> bool:
-        return (self.demand_noise != "none" or self.mfd_scale != (1.0, 1.0, 1.0) or self.mfd_region_cv > 0
-                or self.mfd_scatter_cv > 0)
+        return bool(self.plant_sources())
+
+    def plant_sources(self) -> tuple[str, ...]:
+        """The settings in force that change the plant (a world that is not the MFD plant ignores them)."""
+        off = Uncertainty()
+        return tuple(name for name in ("demand_noise", "demand_cv", "mfd_scale", "mfd_region_cv", "mfd_scatter_cv")
+                     if getattr(self, name) != getattr(off, name))
+
+    def observation_only(self) -> "Uncertainty":
+        """The sources of what the coordinator sees (forecast, measured state), the plant's switched off."""
+        return dataclasses.replace(self, **{name: getattr(Uncertainty(), name) for name in self.plant_sources()})
 
     @property
     def changes_observation(self) -> bool:

@@ -45,6 +45,7 @@ from mfd_coordinator.experiments.sumo_runs import NO_CONTROL, SumoRuns, mfd_runs
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
 from mfd_coordinator.lp.solvers import ROUTES
 from mfd_sim.network import ConfigError, load_network, packaged_config
+from mfd_sim.uncertainty import Uncertainty
 
 SUMO_STRATEGIES = (*STRATEGIES, NO_CONTROL)
 
@@ -158,8 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     for sc in args.scenarios:
         scenarios[sc] = build_scenario(net, sc, out / "sumo" / sc, layout, seed=args.seed)
         write_gui_config(scenarios[sc])
+    seen = {}
+    for sc in args.scenarios:
+        unc = Uncertainty.of_scenario(net.scenario(sc))
+        if unc.plant_sources():
+            print(f"mfd-sumo: scenario {sc}: the network file's {', '.join(unc.plant_sources())} not applied "
+                  "(SUMO is the plant, and the MFD plant beside it stays the model)", file=sys.stderr)
+        seen[sc] = unc.observation_only()
+    info["options"]["uncertainty"] = {sc: u.as_dict() for sc, u in seen.items() if u.active}
+    write_json(out / "run_info.json", info)
     specs = [RunSpec(sc, st, "sumo", args.horizon, args.control_period, args.solver, args.time_limit, args.steps,
-                     args.seed) for sc in args.scenarios for st in args.strategies]
+                     args.seed, uncertainty=seen[sc]) for sc in args.scenarios for st in args.strategies]
     jobs = args.jobs or min(usable_cpus(), len(specs))
     progress = not args.no_progress
     if progress:

@@ -8,6 +8,7 @@ default command, with no coordinator (no control).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import traceback
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ from mfd_coordinator.experiments.runs import (
     step_arrays,
     step_limit,
     step_progress,
+    world,
 )
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_sim.metrics import trajectory_arrays
@@ -48,8 +50,9 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
                             spec.control_period)
     report("start", total=limit)
     t0 = time.perf_counter()
+    _, observe = world(net, dataclasses.replace(spec, uncertainty=spec.uncertainty.observation_only()))
     with SumoPlant(scn, seed=spec.seed) as plant:
-        decide = controller(coord, scn.scenario) if coord is not None else None
+        decide = controller(coord, scn.scenario, observe) if coord is not None else None
         trace = run(plant, decide, limit, on_step=step_progress(report))
         vehicles = list(plant.vehicles.values())
         counts = dict(plant.counts)
@@ -79,8 +82,9 @@ def execute_mfd_run(net, spec: RunSpec, report=None) -> RunOutput:
     limit = step_limit(net, spec)
     report("start", total=limit)
     t0 = time.perf_counter()
-    trace = run(Plant(net, scenario), controller(coord, scenario) if coord is not None else None, limit,
-                step_progress(report))
+    plant, observe = world(net, spec)
+    trace = run(plant or Plant(net, scenario), controller(coord, scenario, observe) if coord is not None else None,
+                limit, step_progress(report))
     row, traj = row_and_trajectory(net, scenario, spec, "mpc", trace, coord, time.perf_counter() - t0, {})
     report("done")
     return RunOutput(spec, row, traj)
