@@ -255,11 +255,17 @@ def failed_output(spec: RunSpec, err: BaseException, tb: str = "") -> RunOutput:
     return RunOutput(spec, row, None, row["error"], tb)
 
 
-def safe_execute(net: Network, spec: RunSpec, report=None) -> RunOutput:
+def run_safely(execute, net, spec: RunSpec, report=None) -> RunOutput:
+    """`execute(net, spec, report)`, or the failed row of what it raised: one failed run must not stop the others."""
     try:
-        return execute_run(net, spec, report)
-    except Exception as err:  # noqa: BLE001 -- one failed run must not stop the others
+        return execute(net, spec, report)
+    except Exception as err:  # noqa: BLE001 -- the run is reported in its row
         return failed_output(spec, err, traceback.format_exc())
+
+
+def safe_execute(net: Network, spec: RunSpec, report=None) -> RunOutput:
+    """`run_all`'s default `execute`: `execute_run`, a failure as its row."""
+    return run_safely(execute_run, net, spec, report)
 
 
 # -- progress -----------------------------------------------------------------------

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import traceback
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +19,7 @@ from mfd_coordinator.experiments.outputs import FAILED_SOURCES, tracking_columns
 from mfd_coordinator.experiments.runs import (
     RunOutput,
     RunSpec,
-    failed_output,
+    run_safely,
     solver_settings_of,
     step_arrays,
     step_limit,
@@ -100,18 +99,12 @@ class SumoRuns:
     scenarios: dict  # scenario name -> SumoScenario
 
     def __call__(self, net, spec: RunSpec, report=None) -> RunOutput:
-        try:
-            return execute_sumo_run(self.scenarios[spec.scenario], spec, report)
-        except Exception as err:  # noqa: BLE001 -- one failed run must not stop the others
-            return failed_output(spec, err, traceback.format_exc())
+        return run_safely(lambda _, s, r: execute_sumo_run(self.scenarios[s.scenario], s, r), net, spec, report)
 
 
 def mfd_runs(net, spec: RunSpec, report=None) -> RunOutput:
-    """`run_all`'s `execute` for the same strategies on the MFD plant."""
-    try:
-        return execute_mfd_run(net, spec, report)
-    except Exception as err:  # noqa: BLE001 -- one failed run must not stop the others
-        return failed_output(spec, err, traceback.format_exc())
+    """`run_all`'s `execute` for the same strategies on the MFD plant (a failure as its row)."""
+    return run_safely(execute_mfd_run, net, spec, report)
 
 
 def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wall: float, extra: dict):
