@@ -30,9 +30,10 @@ suite: setup
 	rm -rf $(OUT)/suite
 	$(BIN)/mfd-suite --params-file config/suite.params.yaml --horizon $(H) --steps 60 --out $(OUT)/suite
 
-# the default case in SUMO under the coordinator: MFD fitted from SUMO first, then heavy demand (docs/sumo.md)
+# the default case in SUMO under the coordinator: MFD fitted from SUMO past capacity first (1-4 x heavy,
+# about 1 h 40 min), then heavy demand (docs/sumo.md)
 sumo: setup
-	$(BIN)/mfd-sumo --calibrate 0.25,0.5,0.75,1 --scenarios heavy --strategies proposed,wdm,none \
+	$(BIN)/mfd-sumo --calibrate 1,2,3,4 --calibration-steps 180 --scenarios heavy --strategies proposed,wdm,none \
 		--horizon $(H) --control-period $(M) --jobs $(JOBS) --out $(OUT)/sumo
 
 bench: setup

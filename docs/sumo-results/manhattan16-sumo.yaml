@@ -1,21 +1,5 @@
 # Network file with a triangular MFD per region fitted from uncontrolled SUMO runs (mfd_sim.sumo).
-# demand levels [1.0], windows of 5 steps
-# region 1: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 2: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 3: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 4: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 5: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 6: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 7: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 8: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 9: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 10: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 11: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 12: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 13: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 14: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 15: never congested; rho_J kept at the source ratio rho_J/rho_c
-# region 16: never congested; rho_J kept at the source ratio rho_J/rho_c
+# demand levels [1.0, 2.0, 3.0, 4.0], windows of 5 steps
 name: manhattan16-sumo
 sampling_time_s: 60
 max_run_min: 360
@@ -30,101 +14,101 @@ region_defaults:
   queue: 10
 regions:
 - id: 1
-  length_km: 0.8075
-  rho_c: 34.943
-  rho_j: 151.418
-  q_c: 1081.2
-  b_max: 444.0
+  length_km: 0.7499
+  rho_c: 132.46
+  rho_j: 1106.502
+  q_c: 3648.0
+  b_max: 1620.0
 - id: 2
-  length_km: 0.8203
-  rho_c: 50.037
-  rho_j: 216.829
-  q_c: 1502.4
-  b_max: 462.6
+  length_km: 0.7784
+  rho_c: 210.23
+  rho_j: 1489.689
+  q_c: 5295.0
+  b_max: 1584.0
 - id: 3
-  length_km: 0.8215
-  rho_c: 52.017
-  rho_j: 225.408
-  q_c: 1488.0
-  b_max: 439.8
+  length_km: 0.7791
+  rho_c: 221.548
+  rho_j: 1486.33
+  q_c: 5184.0
+  b_max: 1584.0
 - id: 4
-  length_km: 0.8234
-  rho_c: 34.073
-  rho_j: 147.651
-  q_c: 1069.2
-  b_max: 456.0
+  length_km: 0.757
+  rho_c: 136.064
+  rho_j: 1011.618
+  q_c: 3672.0
+  b_max: 1632.0
 - id: 5
-  length_km: 0.827
-  rho_c: 53.311
-  rho_j: 231.013
-  q_c: 1501.2
-  b_max: 432.0
+  length_km: 0.7777
+  rho_c: 211.619
+  rho_j: 1461.589
+  q_c: 5232.0
+  b_max: 1596.0
 - id: 6
-  length_km: 0.8391
-  rho_c: 81.652
-  rho_j: 353.825
-  q_c: 2247.6
-  b_max: 588.0
+  length_km: 0.7974
+  rho_c: 305.48
+  rho_j: 2340.092
+  q_c: 7644.0
+  b_max: 1812.0
 - id: 7
-  length_km: 0.8386
-  rho_c: 81.329
-  rho_j: 352.425
-  q_c: 2223.6
-  b_max: 530.4
+  length_km: 0.7964
+  rho_c: 325.864
+  rho_j: 2398.951
+  q_c: 7644.0
+  b_max: 1908.0
 - id: 8
-  length_km: 0.8254
-  rho_c: 54.651
-  rho_j: 236.823
-  q_c: 1526.4
-  b_max: 444.0
+  length_km: 0.7826
+  rho_c: 267.408
+  rho_j: 1748.596
+  q_c: 5035.8
+  b_max: 1524.0
 - id: 9
-  length_km: 0.8161
-  rho_c: 54.616
-  rho_j: 236.669
-  q_c: 1542.6
-  b_max: 444.0
+  length_km: 0.777
+  rho_c: 216.188
+  rho_j: 1481.29
+  q_c: 5436.0
+  b_max: 1608.0
 - id: 10
-  length_km: 0.8436
-  rho_c: 81.595
-  rho_j: 353.579
-  q_c: 2243.4
-  b_max: 577.2
+  length_km: 0.7998
+  rho_c: 313.434
+  rho_j: 2352.788
+  q_c: 7788.0
+  b_max: 1848.0
 - id: 11
-  length_km: 0.8458
-  rho_c: 85.519
-  rho_j: 370.584
-  q_c: 2311.2
-  b_max: 564.0
+  length_km: 0.8043
+  rho_c: 312.715
+  rho_j: 2231.914
+  q_c: 7380.0
+  b_max: 1836.0
 - id: 12
-  length_km: 0.8337
-  rho_c: 52.245
-  rho_j: 226.396
-  q_c: 1538.4
-  b_max: 457.2
+  length_km: 0.7873
+  rho_c: 249.267
+  rho_j: 1737.028
+  q_c: 4884.0
+  b_max: 1572.0
 - id: 13
-  length_km: 0.7995
-  rho_c: 34.825
-  rho_j: 150.909
-  q_c: 1082.4
-  b_max: 474.6
+  length_km: 0.75
+  rho_c: 139.485
+  rho_j: 1063.369
+  q_c: 3696.0
+  b_max: 1632.0
 - id: 14
-  length_km: 0.8231
-  rho_c: 51.796
-  rho_j: 224.451
-  q_c: 1483.8
-  b_max: 456.0
+  length_km: 0.7801
+  rho_c: 203.66
+  rho_j: 1370.988
+  q_c: 5160.0
+  b_max: 1596.0
 - id: 15
-  length_km: 0.829
-  rho_c: 49.802
-  rho_j: 215.81
-  q_c: 1477.2
-  b_max: 444.0
+  length_km: 0.7851
+  rho_c: 216.857
+  rho_j: 1576.568
+  q_c: 5244.0
+  b_max: 1572.0
 - id: 16
-  length_km: 0.8287
-  rho_c: 33.953
-  rho_j: 147.13
-  q_c: 1063.8
-  b_max: 450.6
+  length_km: 0.7568
+  rho_c: 136.915
+  rho_j: 1317.917
+  q_c: 3552.0
+  b_max: 1608.0
 adjacency:
 - - 1
   - 2
