@@ -120,6 +120,14 @@ def test_measurement_noise_keeps_counts_non_negative_below_jam_and_chargers_exac
     s = plant.state
     assert not np.array_equal(seen.n, s.n) and (seen.n >= 0).all() and (seen.queue >= 0).all()
     assert (seen.n.sum(axis=(1, 2)) <= NET.rho_j * NET.length_km + 1e-9).all()
+    # a full station: noise never reports more queued EVs than Q_bar (the LP would be infeasible)
+    full = s.copy()
+    full.queue[:, :, 1:] = NET.queue[:, None, None] / (full.queue.shape[1] * (full.queue.shape[2] - 1))
+    seen_full = [Observation(NET, Uncertainty(measurement_cv=0.1), seed=2, replication=r).state(full)
+                 for r in range(20)]
+    totals = np.array([o.queue.sum(axis=(1, 2)) for o in seen_full])
+    assert (totals <= NET.queue + 1e-9).all() and (totals < NET.queue - 1e-6).any()
+    assert np.isclose(totals, NET.queue).mean() > 0.3  # about half the draws came out above Q_bar, capped
     np.testing.assert_array_equal(seen.release, s.release)
     assert (seen.requested, seen.exited, seen.step) == (s.requested, s.exited, s.step)
     np.testing.assert_array_equal(plant.state.n, s.n)  # the plant's own state is untouched

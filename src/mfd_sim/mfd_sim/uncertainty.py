@@ -21,7 +21,8 @@ negative: ``exp(s z - s^2 / 2)``, ``s^2 = ln(1 + cv^2)``, ``z ~ N(0, 1)``):
   is scattered around the curve by a factor of that relative noise;
 * ``measurement_cv``: the state the coordinator receives has every vehicle
   count in the network, the buffers and the queues (not the chargers, whose
-  stations know them) times a factor of that relative noise.
+  stations know them) times a factor of that relative noise, a region's
+  total capped at jam density and a station's queue at ``Q_bar``.
 
 Each setting can come from the network file (a scenario's ``uncertainty:``
 mapping, `Scenario.uncertainty`) or from the command line, which wins
@@ -183,6 +184,13 @@ class UncertainPlant(Plant):
         return np.minimum(out * f[:, None, None], n)  # a region never sends more vehicles than it holds
 
 
+def _cap(layers: np.ndarray, bound: np.ndarray) -> None:
+    """Scale each region's (R, D, G) layers down, in place, so that their total is at most `bound` (R,)."""
+    total = layers.sum(axis=(1, 2))
+    over = total > bound
+    layers[over] *= (bound[over] / total[over])[:, None, None]
+
+
 class Observation:
     """What the coordinator sees of a replication: the forecast with its error, the state with its noise.
 
@@ -211,11 +219,10 @@ class Observation:
         for name in ("n", "buffer", "queue"):
             a = getattr(seen, name)
             a *= lognormal_factor(rng, cv, a.shape)
-        # no estimate puts a region beyond jam density: scale such a region's layers down to it
-        jam = self.net.rho_j * self.net.length_km
-        total = seen.n.sum(axis=(1, 2))
-        over = total > jam
-        seen.n[over] *= (jam[over] / total[over])[:, None, None]
+        # no estimate puts a region beyond jam density or a station's queue beyond Q_bar (the
+        # coordinator's LP cannot start from a state the physics excludes): scale such layers down to it
+        _cap(seen.n, self.net.rho_j * self.net.length_km)
+        _cap(seen.queue, self.net.queue)
         return seen
 
     def __call__(self, state: PlantState, forecast: np.ndarray) -> tuple[PlantState, np.ndarray]:
