@@ -122,6 +122,32 @@ def test_a_sweep_resumes_where_it_stopped(config, local_sweep, tmp_path, capsys)
     assert "already in" not in capsys.readouterr().err
 
 
+def test_the_code_fingerprint_follows_the_packages_not_the_documentation(tmp_path):
+    """A sweep resumes across a commit of README or tests, and not across a change of the source under src/."""
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@example.org", *args],
+                       check=True, capture_output=True)
+
+    pkg = tmp_path / "src" / "pkg"
+    pkg.mkdir(parents=True)
+    (pkg / "model.py").write_text("RATE = 1\n")
+    (tmp_path / "README.md").write_text("one\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "one")
+    first = outputs.code_fingerprint(pkg)
+    (tmp_path / "README.md").write_text("two\n")
+    git("commit", "-q", "-am", "docs")
+    assert outputs.code_fingerprint(pkg) == first
+    (pkg / "model.py").write_text("RATE = 2\n")
+    dirty = outputs.code_fingerprint(pkg)
+    assert dirty != first
+    git("commit", "-q", "-am", "code")
+    assert outputs.code_fingerprint(pkg) not in (first, dirty)
+
+
 def _config_with(tmp_path, uncertainty: dict):
     import yaml
 

@@ -330,37 +330,41 @@ def package_versions() -> dict:
     return out
 
 
+def _git(where: Path, *args: str, timeout: float = 10) -> str | None:
+    """`git -C where args...`'s output, or None when git is missing or fails (outside a checkout)."""
+    try:
+        p = subprocess.run(["git", "-C", str(where), *args], capture_output=True, text=True, timeout=timeout)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return p.stdout.strip() if p.returncode == 0 else None
+
+
 def git_revision(where: Path | None = None) -> dict:
     """`git rev-parse HEAD` of the source tree (None outside a git checkout)."""
     where = Path(where or Path(__file__).resolve().parent)
-
-    def git(*args):
-        try:
-            p = subprocess.run(["git", "-C", str(where), *args], capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return p.stdout.strip() if p.returncode == 0 else None
-
-    rev = git("rev-parse", "HEAD")
+    rev = _git(where, "rev-parse", "HEAD")
     if rev is None:
         return {"revision": None, "dirty": None}
-    status = git("status", "--porcelain", "--untracked-files=no")
+    status = _git(where, "status", "--porcelain", "--untracked-files=no")
     return {"revision": rev, "dirty": bool(status) if status is not None else None}
 
 
-def code_fingerprint() -> str:
-    """What the results depend on besides the options: the source revision and any uncommitted change to it.
+SOURCE_DIR = "src"  # the checkout's packages: what a run's results depend on besides its options and network file
 
-    Outside a git checkout, the installed package versions stand for it.
+
+def code_fingerprint(where: Path | None = None) -> str:
+    """What the results depend on besides the options: the committed packages (`src/`) and any uncommitted change.
+
+    A commit that changes only the documentation, the tests or the scripts keeps it, so a sweep resumes
+    across it. Outside a git checkout, the installed package versions stand for it.
     """
-    where = Path(__file__).resolve().parent
-    try:
-        rev = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=10)
-        diff = subprocess.run(["git", "-C", str(where), "diff", "HEAD"], capture_output=True, text=True, timeout=30)
-        text = rev.stdout + diff.stdout if rev.returncode == 0 else json.dumps(package_versions(), sort_keys=True)
-    except (OSError, subprocess.SubprocessError):
+    where = Path(where or Path(__file__).resolve().parent)
+    tree = _git(where, "rev-parse", f"HEAD:{SOURCE_DIR}")
+    diff = _git(where, "diff", "HEAD", "--", f":/{SOURCE_DIR}", timeout=30)
+    if tree is None or diff is None:
         text = json.dumps(package_versions(), sort_keys=True)
+    else:
+        text = tree + diff
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
