@@ -155,12 +155,10 @@ def main(argv: list[str] | None = None) -> int:
         net = load_network(source)
     (out / CONFIG_COPY).write_text(source.read_text())
 
-    scenarios = {}
+    scenarios, seen = {}, {}
     for sc in args.scenarios:
         scenarios[sc] = build_scenario(net, sc, out / "sumo" / sc, layout, seed=args.seed)
         write_gui_config(scenarios[sc])
-    seen = {}
-    for sc in args.scenarios:
         unc = Uncertainty.of_scenario(net.scenario(sc))
         if unc.plant_sources():
             print(f"mfd-sumo: scenario {sc}: the network file's {', '.join(unc.plant_sources())} not applied "
