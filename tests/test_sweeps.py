@@ -125,7 +125,6 @@ def test_a_sweep_resumes_where_it_stopped(config, local_sweep, tmp_path, capsys)
 
 def test_the_code_fingerprint_follows_the_packages_not_the_documentation(tmp_path):
     """A sweep resumes across a commit of README or tests, and not across a change of the source under src/."""
-
     def git(*args):
         subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@example.org", *args],
                        check=True, capture_output=True)
