@@ -14,7 +14,8 @@ $(BIN)/.installed: requirements.txt src/*/setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -r requirements.txt
-	$(BIN)/pip install --quiet --no-deps -e src/mfd_msgs_py -e src/mfd_sim -e src/mfd_coordinator
+	$(BIN)/pip install --quiet --no-deps -e src/mfd_msgs_py -e src/mfd_model -e src/mfd_sim -e src/mfd_coordinator \
+		-e src/mfd_bags -e src/mfd_bringup -e src/mfd_experiments
 	touch $@
 
 setup: $(BIN)/.installed

@@ -1,1 +1,1 @@
-../src/mfd_sim/mfd_sim/config/grid12x12.yaml
+../src/mfd_model/mfd_model/config/grid12x12.yaml

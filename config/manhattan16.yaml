@@ -1,1 +1,1 @@
-../src/mfd_sim/mfd_sim/config/manhattan16.yaml
+../src/mfd_model/mfd_model/config/manhattan16.yaml

@@ -1,1 +1,1 @@
-../src/mfd_coordinator/mfd_coordinator/bringup/config/quick.params.yaml
+../src/mfd_bringup/mfd_bringup/config/quick.params.yaml

@@ -1,1 +1,1 @@
-../src/mfd_coordinator/mfd_coordinator/bringup/config/suite.params.yaml
+../src/mfd_bringup/mfd_bringup/config/suite.params.yaml

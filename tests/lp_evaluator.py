@@ -1,10 +1,10 @@
-"""An independent check of coordinator plans, written from MODEL.md sections 2-5.
+"""An independent check of coordinator plans, written from docs/model.md sections 2-5.
 
 It does not use `mfd_coordinator.lp.problem` (nor its layout matrices): it reads
 the solution arrays through the flat index conventions documented in
 `mfd_coordinator.lp.index_map` (reshaping them to (H, R, D, G) and friends),
 recomputes every balance step by step with plain numpy, and checks every
-constraint of the linear program of MODEL.md section 4 and the strategy
+constraint of the linear program of docs/model.md §4 and the strategy
 restrictions of section 5.  Units are those of the LP: vehicles and steps
 (a flow X veh/h moves X*T_s vehicles in one step).
 
@@ -54,7 +54,7 @@ def next_hops(net) -> np.ndarray:
     """(R, D) shortest-path next hop (hop count; ties to the lowest region id), -1 at d.
 
     Written again here (breadth-first search from each destination) rather than
-    taken from mfd_sim, so the sp restriction is checked against MODEL.md itself.
+    taken from mfd_sim, so the sp restriction is checked against docs/model.md itself.
     """
     R = net.n_regions
     nbrs = {r: sorted({int(b) for a, b in net.edges if a == r}) for r in range(R)}
@@ -81,7 +81,7 @@ def free_flow_steps(net) -> np.ndarray:
     """(R, D) least steps from region r to leaving at destination d at free flow.
 
     Each region on the path, r and d included, takes L / (v_f T_s) steps
-    (MODEL.md section 4, the terminal cost-to-go). Written again here
+    (docs/model.md §4, the terminal cost-to-go). Written again here
     (Floyd-Warshall on region weights) rather than taken from mfd_sim.
     """
     R = net.n_regions
@@ -96,7 +96,7 @@ def free_flow_steps(net) -> np.ndarray:
 
 
 def _boundary_law(rho, rho_j, b_max, alpha):
-    """B(rho) of MODEL.md section 2, veh/h (0 beyond jam density)."""
+    """B(rho) of docs/model.md §2, veh/h (0 beyond jam density)."""
     falling = b_max / (1.0 - alpha) * (1.0 - rho / rho_j)
     return np.maximum(np.where(rho <= alpha * rho_j, b_max, falling), 0.0)
 
@@ -115,7 +115,7 @@ def check_plan(
     terminal_clearance: tuple[str, ...] = ProblemSettings.terminal_clearance,
     rtol: float = 1e-6,
 ) -> Report:
-    """Check an LP solution against MODEL.md; returns a `Report` (see `.failures`).
+    """Check an LP solution against docs/model.md; returns a `Report` (see `.failures`).
 
     The tolerance is `rtol` times the number of vehicles involved (at least 1).
     The report's `objective` is J recomputed from the states (vehicle-steps) plus
@@ -138,7 +138,7 @@ def check_plan(
     conn = values["connect"].reshape(H, R, D, V1)
     chg = values["chargers"].reshape(H, R)
     # EVs due to leave a charger that stay connected because their region has no room
-    # (the plant's rule, MODEL.md section 6); due again one step later
+    # (the plant's rule, docs/model.md §6); due again one step later
     held = values["held"].reshape(H, R, D, V1) if "held" in values else np.zeros((H, R, D, V1))
 
     n0 = np.asarray(params.n0, float).reshape(R, D, G)
@@ -239,7 +239,7 @@ def check_plan(
     if fulfilment == "hard":
         rep.add("fulfilment S^d(T) = S^c(T)", abs(unfulfilled))
 
-    # -- strategy restrictions (MODEL.md section 5)
+    # -- strategy restrictions (docs/model.md §5)
     if strategy == "nc":
         rep.add("nc: EV transfers", np.abs(x[..., 1:]))
         not_origin = np.setdiff1d(np.arange(R), net.origins)

@@ -1,6 +1,6 @@
 """Small network descriptions for tests (plain dicts for `network_from_dict`).
 
-Region parameters default to the paper's (MODEL.md section 7); tests override
+Region parameters default to the paper's (docs/model.md §7); tests override
 what their hand computation needs.
 """
 

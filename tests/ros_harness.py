@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from mfd_model.state import trajectory_difference
 from mfd_msgs_py.domains import reserve_domain_id, ros_env  # noqa: F401 -- the tests' import point
 from mfd_msgs_py.harness import RosHarness  # noqa: F401 -- the tests' import point
-from mfd_sim.plant import trajectory_difference
 
 _held = []  # reservations of the running test (conftest releases them after it)
 

@@ -6,7 +6,7 @@ Origins 1 and 4, destinations 2 and 3 (regions row by row: 1 2 / 3 4).  Charging
 
 from __future__ import annotations
 
-from mfd_sim.network import grid_network_dict, network_from_dict
+from mfd_model.network import grid_network_dict, network_from_dict
 
 SHORT = {"ramp_up_end_min": 2, "plateau_end_min": 6, "end_min": 8, "mean_veh_per_h": 600, "od_split": "uniform"}
 

@@ -4,7 +4,7 @@ import csv
 
 import pytest
 
-from mfd_coordinator.tools.bench import _summary, main, run_case
+from mfd_experiments.bench import _summary, main, run_case
 
 pytestmark = [pytest.mark.slow, pytest.mark.process]  # each case runs in its own process
 

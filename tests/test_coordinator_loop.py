@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 
 from lp_evaluator import check_plan, next_hops
-from mfd_coordinator.coordinator import Coordinator, controller, run_closed_loop, run_open_loop
+from mfd_coordinator.coordinator import Coordinator, controller
 from mfd_coordinator.lp.problem import STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolveResult, SolverSettings
-from mfd_sim.command import default_command, validate_command
-from mfd_sim.model import demand_series, entry_capacity
-from mfd_sim.network import grid_network_dict, load_network, network_from_dict
+from mfd_experiments.closed_loop import run_closed_loop, run_open_loop
+from mfd_model.command import default_command, validate_command
+from mfd_model.demand import demand_series
+from mfd_model.laws import entry_capacity
+from mfd_model.network import grid_network_dict, load_network, network_from_dict
+from mfd_model.runner import run
 from mfd_sim.plant import Plant
-from mfd_sim.runner import run
 from netfactory import net_dict
 
 G0 = [{"name": "g0", "charging_steps": 0, "share": 1.0}]
@@ -455,7 +457,7 @@ def test_runs_on_the_lp_model_follow_the_plans_own_prediction():
     # prediction) and the open-loop plan's own trajectory: vehicles are conserved
     # and, without congestion, the plant (which executes the first planned step
     # exactly) gives the same run as the model.
-    from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
+    from mfd_experiments.lp_model import run_on_lp_model, run_open_loop_on_lp_model
 
     net = grid2(groups=EVS, mean=900.0, chargers=(5, 5, 5, 5))
     sc = net.scenario("s")

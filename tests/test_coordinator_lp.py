@@ -1,4 +1,4 @@
-"""The coordinator's LP (MODEL.md section 4): DPP form, hand-computed optima, all
+"""The coordinator's LP (docs/model.md §4): DPP form, hand-computed optima, all
 solver routes, the independent evaluator (tests/lp_evaluator.py), the
 strategies' restrictions in the plan, and plans turned into commands.
 
@@ -35,10 +35,12 @@ from mfd_coordinator.lp.problem import (
     clearance_cuts,
 )
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
-from mfd_sim.command import outflow_share_sum, validate_command
-from mfd_sim.model import demand_series, sending_flow, shortest_path_next_hop
-from mfd_sim.network import grid_network_dict, load_network, network_from_dict
-from mfd_sim.plant import Plant, empty_state
+from mfd_model.command import outflow_share_sum, validate_command
+from mfd_model.demand import demand_series
+from mfd_model.laws import sending_flow, shortest_path_next_hop
+from mfd_model.network import grid_network_dict, load_network, network_from_dict
+from mfd_model.state import empty_state
+from mfd_sim.plant import Plant
 from netfactory import line_dict, net_dict, single_dict
 
 ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer")
@@ -512,7 +514,7 @@ def test_the_plant_executes_the_first_planned_step(congested_default, strategy):
     lay = cpb.layout
     held = sending_flow(net, s.n).reshape(-1) - _outflow(lay, res.values)[0]
     assert held.sum() > 1.0  # the plan holds vehicles in their regions
-    # (wdm's command admits all the origin can take, by MODEL.md's definition of the
+    # (wdm's command admits all the origin can take, by docs/model.md's definition of the
     # strategy; here its plan's own admissions are applied, to compare like with like)
     cmd = plan_commands(net, lay, res.values, par, steps=1)[0]
     plant = Plant(net, state=s)

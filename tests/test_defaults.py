@@ -6,11 +6,11 @@ from pathlib import Path
 import yaml
 
 from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.experiments.cli import build_parser
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_coordinator.ros.coordinator_node import PARAMS
-from mfd_sim.network import load_network
+from mfd_experiments.cli import build_parser
+from mfd_model.network import load_network
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def test_the_horizon_and_time_limit_defaults_agree_across_entry_points():
 
 
 def test_mfd_suite_runs_the_installed_parameter_file_unless_told_otherwise():
-    from mfd_coordinator.bringup.suite import packaged_params
+    from mfd_bringup.suite import packaged_params
 
     installed = packaged_params()
     # the repository's config/suite.params.yaml is a link to the installed file

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
-from mfd_coordinator.experiments import cli, figures, outputs, runs
-from mfd_sim.network import grid_network_dict, load_network, network_from_dict
+from mfd_experiments import cli, figures, outputs, runs
+from mfd_model.network import grid_network_dict, load_network, network_from_dict
 
 pytestmark = [pytest.mark.slow, pytest.mark.process]  # whole case studies, in worker processes
 

@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from mfd_coordinator.coordinator import Coordinator, run_closed_loop
-from mfd_coordinator.experiments.cli import main as experiment_main
+from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.problem import (
     ProblemSettings,
@@ -16,8 +15,11 @@ from mfd_coordinator.lp.problem import (
     stage_sums,
 )
 from mfd_coordinator.lp.solvers import LPSolver
-from mfd_sim.network import network_from_dict
-from mfd_sim.plant import Plant, empty_state
+from mfd_experiments.cli import main as experiment_main
+from mfd_experiments.closed_loop import run_closed_loop
+from mfd_model.network import network_from_dict
+from mfd_model.state import empty_state
+from mfd_sim.plant import Plant
 from netfactory import single_dict
 
 

@@ -1,15 +1,13 @@
-"""Pure model functions (MODEL.md section 2, demand of section 7), hand-computed."""
+"""Pure model functions (docs/model.md §2, demand of section 7), hand-computed."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mfd_sim.model import (
+from mfd_model.demand import demand_at, demand_rate, demand_series
+from mfd_model.laws import (
     boundary_capacity,
-    demand_at,
-    demand_rate,
-    demand_series,
     edge_capacity,
     entry_capacity,
     hop_distances,
@@ -18,7 +16,7 @@ from mfd_sim.model import (
     region_density,
     shortest_path_next_hop,
 )
-from mfd_sim.network import load_network, network_from_dict
+from mfd_model.network import load_network, network_from_dict
 from netfactory import net_dict
 
 

@@ -137,9 +137,9 @@ def test_command_without_objective_round_trips_as_null():
 
 
 def test_real_network_plant_state_and_default_command_round_trip():
-    network = pytest.importorskip("mfd_sim.network")
-    from mfd_sim.command import default_command
-    from mfd_sim.runner import run_plant
+    network = pytest.importorskip("mfd_model.network")
+    from mfd_model.command import default_command
+    from mfd_sim.plant import run_plant
 
     net = network.load_network()
     dims = Dims.from_network(net)
@@ -403,8 +403,8 @@ def test_encoding_imports_neither_ros_nor_mfd_sim():
 def test_the_command_message_carries_exactly_the_plant_commands_arrays():
     from dataclasses import fields
 
+    from mfd_model.command import COMMAND_FIELDS, PlantCommand
     from mfd_msgs_py import CommandMsg
-    from mfd_sim.command import COMMAND_FIELDS, PlantCommand
 
     arrays = tuple(f.name for f in fields(CommandMsg) if "spec" in f.metadata and f.metadata["spec"].kind == "array")
     assert COMMAND_FIELDS == tuple(f.name for f in fields(PlantCommand)) == arrays

@@ -9,13 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from mfd_sim.network import (
-    ConfigError,
-    grid_network_dict,
-    load_network,
-    network_from_dict,
-    packaged_config,
-)
+from mfd_model.network import ConfigError, grid_network_dict, load_network, network_from_dict, packaged_config
 from netfactory import line_dict, net_dict
 
 REPO = Path(__file__).resolve().parents[1]

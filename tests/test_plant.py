@@ -1,4 +1,4 @@
-"""The plant (MODEL.md section 6) on tiny networks, every number derived by hand.
+"""The plant (docs/model.md §6) on tiny networks, every number derived by hand.
 
 Most networks use T_s = 36 s = 0.01 h, so a flow of X veh/h moves X/100
 vehicles in a step; the paper's MFD (rho_c 30, rho_J 130, q_c 1800: v_f 60,
@@ -12,12 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mfd_sim.command import default_command, outflow_share_sum, validate_command
-from mfd_sim.metrics import summarise, trajectory_arrays
-from mfd_sim.model import sending_flow
-from mfd_sim.network import load_network, network_from_dict
-from mfd_sim.plant import InvariantViolation, Plant, empty_state
-from mfd_sim.runner import Decision, run, run_plant
+from mfd_model.command import default_command, outflow_share_sum, validate_command
+from mfd_model.laws import sending_flow
+from mfd_model.metrics import summarise, trajectory_arrays
+from mfd_model.network import load_network, network_from_dict
+from mfd_model.runner import Decision, run
+from mfd_model.state import InvariantViolation, empty_state
+from mfd_sim.plant import Plant, run_plant
 from netfactory import line_dict, single_dict, zeros_demand
 
 G0 = {"name": "g0", "charging_steps": 0, "share": 1.0}
@@ -770,7 +771,7 @@ def test_run_plant_max_steps_and_callback():
 
 
 def test_a_run_is_over_when_demand_has_ended_and_everyone_has_exited():
-    from mfd_sim.runner import everyone_exited, run_is_over
+    from mfd_model.runner import everyone_exited, run_is_over
 
     # within 1e-6 of the demand counts as none left (solver float dust), more does not
     assert everyone_exited(0.0, 0.0) and everyone_exited(0.01, 10_000.0) and not everyone_exited(0.011, 10_000.0)

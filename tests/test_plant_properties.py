@@ -12,9 +12,10 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mfd_sim.command import PlantCommand, default_command, outflow_share_sum, validate_command
-from mfd_sim.network import network_from_dict
-from mfd_sim.plant import Plant, empty_state
+from mfd_model.command import PlantCommand, default_command, outflow_share_sum, validate_command
+from mfd_model.network import network_from_dict
+from mfd_model.state import empty_state
+from mfd_sim.plant import Plant
 from netfactory import net_dict
 
 TOL = 1e-9

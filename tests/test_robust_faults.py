@@ -1,4 +1,4 @@
-"""Faults in closed loop on a small network (`mfd_coordinator.tools.robustness`, the `mfd-robustness` command).
+"""Faults in closed loop on a small network (`mfd_experiments.robustness`, the `mfd-robustness` command).
 
 A 3 x 3 grid near its capacity (3300 veh/h for 20 minutes: the coordinator
 clears it in 33 steps of 60 s, the plant's default command alone gridlocks
@@ -19,10 +19,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mfd_coordinator.coordinator import run_closed_loop
 from mfd_coordinator.lp.problem import ProblemSettings
-from mfd_coordinator.tools import robustness as rb
-from mfd_sim.network import load_network
+from mfd_experiments import robustness as rb
+from mfd_experiments.closed_loop import run_closed_loop
+from mfd_model.network import load_network
 
 # the fault runs drive the nodes in-process; some start processes too (marked there)
 pytestmark = pytest.mark.ros
@@ -54,7 +54,7 @@ def assert_sound(rep: rb.RunReport, bound_pct: float):
 
 def test_baseline_clears_the_network_and_no_control_does_not(setup):
     """The reference: the fault-free closed loop empties the network; the default command alone gridlocks it."""
-    from mfd_sim.runner import run_plant
+    from mfd_sim.plant import run_plant
 
     m = setup.baseline.metrics
     assert m.steps < 60 and m.vehicles_exited == pytest.approx(m.vehicles_requested, rel=1e-9)
@@ -165,8 +165,8 @@ def coordinator(setup):
 def test_whatever_the_solver_returns_the_plant_applies_bounded_shares(setup, coordinator, seed, kind):
     """The solver's values replaced by garbage: the coordinator either falls back or sends shares within bounds,
     and the plant moves no more vehicles than physics allows (its own checks run every step)."""
-    from mfd_sim.command import outflow_share_sum, validate_command
-    from mfd_sim.model import demand_series
+    from mfd_model.command import outflow_share_sum, validate_command
+    from mfd_model.demand import demand_series
     from mfd_sim.plant import Plant
 
     net, sc = setup.net, setup.net.scenario()

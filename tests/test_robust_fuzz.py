@@ -38,7 +38,11 @@ from hypothesis import strategies as st
 from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
-from mfd_coordinator.tools.robustness import small_network_dict, write_network
+from mfd_experiments.robustness import small_network_dict, write_network
+from mfd_model.command import default_command
+from mfd_model.demand import demand_series
+from mfd_model.messages import command_text, dims_of, forecast_text, state_from_msg, state_text
+from mfd_model.network import load_network
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,
@@ -52,10 +56,6 @@ from mfd_msgs_py import (
     decode_state,
     qos_profile,
 )
-from mfd_sim.command import default_command
-from mfd_sim.messages import command_text, dims_of, forecast_text, state_from_msg, state_text
-from mfd_sim.model import demand_series
-from mfd_sim.network import load_network
 from mfd_sim.plant import Plant
 from mfd_sim.simulator_node import SimulatorNode
 from ros_harness import RosHarness, assert_records_equal, assert_states_equal

@@ -14,7 +14,7 @@ import pytest
 
 pytestmark = [pytest.mark.ros, pytest.mark.process]
 
-LAUNCH_FILE = Path(__file__).resolve().parents[1] / "src/mfd_coordinator/launch/mfd_suite.launch.py"
+LAUNCH_FILE = Path(__file__).resolve().parents[1] / "src/mfd_bringup/launch/mfd_suite.launch.py"
 
 
 class _Recorded:
@@ -62,7 +62,7 @@ def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
     assert declared == {"params_file": "", "record": "true", "bag_path": ""}
     nodes = _nodes(actions)
     assert {n: (k["package"], k["executable"]) for n, k in nodes.items()} == {
-        "recorder": ("mfd_coordinator", "recorder"),
+        "recorder": ("mfd_bags", "recorder"),
         "coordinator": ("mfd_coordinator", "coordinator"),
         "simulator": ("mfd_sim", "simulator"),
     }
@@ -83,7 +83,7 @@ def test_the_params_file_defaults_to_the_installed_one(monkeypatch):
     index.get_package_share_directory = lambda pkg: f"/opt/ws/install/{pkg}/share/{pkg}"
     monkeypatch.setitem(sys.modules, "ament_index_python.packages", index)
     declared, _ = _actions(monkeypatch)
-    assert declared["params_file"] == "/opt/ws/install/mfd_coordinator/share/mfd_coordinator/config/suite.params.yaml"
+    assert declared["params_file"] == "/opt/ws/install/mfd_bringup/share/mfd_bringup/config/suite.params.yaml"
 
 
 @pytest.mark.parametrize("record", ["false", "False", "0"])

@@ -7,13 +7,16 @@ import time
 import numpy as np
 import pytest
 
-from mfd_coordinator.bags.evaluate import decode_run, recorded_metrics, rerun_coordinator
-from mfd_coordinator.bags.recorder_node import RecorderNode
-from mfd_coordinator.bags.storage import read_bag
-from mfd_coordinator.coordinator import Coordinator, run_closed_loop
+from mfd_bags.evaluate import decode_run, recorded_metrics, rerun_coordinator
+from mfd_bags.recorder_node import RecorderNode
+from mfd_bags.storage import read_bag
+from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.ros import coordinator_node
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
+from mfd_experiments.closed_loop import run_closed_loop
+from mfd_model.messages import dims_of, state_from_msg
+from mfd_model.network import load_network
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,
@@ -24,8 +27,6 @@ from mfd_msgs_py import (
     qos_profile,
     start_gate,
 )
-from mfd_sim.messages import dims_of, state_from_msg
-from mfd_sim.network import load_network
 from mfd_sim.simulator_node import SimulatorNode
 from ros_harness import RosHarness, assert_records_equal, assert_states_equal
 
@@ -103,7 +104,7 @@ def test_replayed_bag_delivers_the_recorded_commands(recorded):
     """Play the bag (rate 0: as fast as possible) into a subscriber: the same command texts arrive."""
     from std_msgs.msg import String
 
-    from mfd_coordinator.bags.player import BagPlayer
+    from mfd_bags.player import BagPlayer
 
     _, _, bag_path = recorded
     bag = read_bag(bag_path, {COMMAND_TOPIC, STATE_TOPIC})
@@ -127,8 +128,8 @@ def test_replayed_bag_delivers_the_recorded_commands(recorded):
 
 def test_replay_keeps_the_recorded_timing(tmp_path):
     """rate 1: messages go out as far apart as they were recorded (rate 4: a quarter)."""
-    from mfd_coordinator.bags.player import BagPlayer
-    from mfd_coordinator.bags.storage import BagWriter, string_to_cdr
+    from mfd_bags.player import BagPlayer
+    from mfd_bags.storage import BagWriter, string_to_cdr
 
     w = BagWriter(tmp_path / "b")
     for i in range(3):
@@ -153,8 +154,8 @@ def test_bad_messages_are_logged_and_the_run_goes_on(ros, tmp_path, reference):
     """
     from std_msgs.msg import String
 
-    from mfd_sim.command import default_command
-    from mfd_sim.messages import command_text
+    from mfd_model.command import default_command
+    from mfd_model.messages import command_text
 
     coord = ros.add(CoordinatorNode(context=ros.context, horizon=H))
     sim = ros.add(SimulatorNode(context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False,

@@ -7,10 +7,15 @@ import time
 import numpy as np
 import pytest
 
-from mfd_coordinator.bags.storage import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
-from mfd_coordinator.coordinator import Coordinator, StepStatus, run_closed_loop
+from mfd_bags.storage import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
+from mfd_coordinator.coordinator import Coordinator, StepStatus
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.ros.command_worker import CommandWorker, status_text
+from mfd_experiments.closed_loop import run_closed_loop
+from mfd_model.command import default_command
+from mfd_model.demand import demand_series
+from mfd_model.messages import command_text, dims_of, state_from_msg
+from mfd_model.network import load_network
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     STATE_TOPIC,
@@ -21,11 +26,7 @@ from mfd_msgs_py import (
     decode_state,
 )
 from mfd_msgs_py.ros_node import Param, ParamError, coerce, help_text
-from mfd_sim.command import default_command
 from mfd_sim.command_holder import CommandHolder
-from mfd_sim.messages import command_text, dims_of, state_from_msg
-from mfd_sim.model import demand_series
-from mfd_sim.network import load_network
 from mfd_sim.session import SimSession
 from ros_harness import assert_records_equal, assert_states_equal
 
@@ -104,7 +105,8 @@ SOURCES = {"demand_noise": "poisson", "mfd_scale": [0.9, 1.0, 1.0], "mfd_region_
 def test_session_draws_the_scenario_uncertainty_as_mfd_experiment_does():
     import dataclasses
 
-    from mfd_sim.uncertainty import Observation, UncertainPlant, Uncertainty
+    from mfd_model.uncertainty import Uncertainty
+    from mfd_sim.world import Observation, UncertainPlant
 
     sc = dataclasses.replace(NET.scenario("heavy"), uncertainty=SOURCES)
     unc = Uncertainty(**SOURCES)
@@ -310,7 +312,7 @@ def test_docs_list_every_parameter():
     """docs/ros.md documents each node's parameters; a new parameter must be added there too."""
     from pathlib import Path
 
-    from mfd_coordinator.bags.recorder_node import PARAMS as REC
+    from mfd_bags.recorder_node import PARAMS as REC
     from mfd_coordinator.ros.coordinator_node import PARAMS as COORD
     from mfd_sim.simulator_node import PARAMS as SIM
 
@@ -322,7 +324,7 @@ def test_docs_list_every_parameter():
 
 
 def test_missing_steps_of_a_recording_are_named_in_one_line():
-    from mfd_coordinator.bags.evaluate import RecordedRun, gaps_text, missing_steps
+    from mfd_bags.evaluate import RecordedRun, gaps_text, missing_steps
 
     run = RecordedRun()
     run.states = {k: object() for k in range(21) if k != 20}

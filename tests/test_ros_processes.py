@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from mfd_coordinator.bags.evaluate import decode_run
-from mfd_coordinator.bags.storage import read_bag
-from mfd_coordinator.coordinator import run_closed_loop
+from mfd_bags.evaluate import decode_run
+from mfd_bags.storage import read_bag
 from mfd_coordinator.lp.problem import ProblemSettings
-from mfd_sim.messages import dims_of
-from mfd_sim.network import load_network
+from mfd_experiments.closed_loop import run_closed_loop
+from mfd_model.messages import dims_of
+from mfd_model.network import load_network
 from ros_harness import fresh_domain_id, ros_env
 
 pytestmark = [pytest.mark.ros, pytest.mark.process]
@@ -25,7 +25,7 @@ PY = sys.executable
 
 
 def _suite_argv(out, *extra):
-    return [PY, "-m", "mfd_coordinator.bringup.suite", "--horizon", str(H), "--out", str(out),
+    return [PY, "-m", "mfd_bringup.suite", "--horizon", str(H), "--out", str(out),
             "--domain-id", str(fresh_domain_id()), *extra]
 
 
@@ -69,24 +69,24 @@ def test_suite_trajectory_equals_the_closed_loop(suite_run):
 def test_replay_cli_reevaluates_the_bag(suite_run):
     _, out = suite_run
     bag = str(out / "bag")
-    m = subprocess.run([PY, "-m", "mfd_coordinator.bags.replay", "metrics", bag, "--json"],
+    m = subprocess.run([PY, "-m", "mfd_bags.replay", "metrics", bag, "--json"],
                        capture_output=True, text=True, timeout=60)
     assert m.returncode == 0, m.stderr
     recorded = json.loads((out / "results.json").read_text())["metrics"]
     assert json.loads(m.stdout)["avg_total_min"] == pytest.approx(recorded["avg_total_min"], rel=1e-12)
     # re-solving every recorded state: generous, a loaded 2-core CI machine is slow
-    c = subprocess.run([PY, "-m", "mfd_coordinator.bags.replay", "coordinator", bag, "--json"],
+    c = subprocess.run([PY, "-m", "mfd_bags.replay", "coordinator", bag, "--json"],
                        capture_output=True, text=True, timeout=300)
     assert c.returncode == 0, c.stdout + c.stderr
     cmp = json.loads(c.stdout)
     assert cmp["compared"] == N + 1 and cmp["max_abs_diff"] == 0.0 and cmp["differing_steps"] == []
-    bad = subprocess.run([PY, "-m", "mfd_coordinator.bags.replay", "metrics", str(out / "nothing")],
+    bad = subprocess.run([PY, "-m", "mfd_bags.replay", "metrics", str(out / "nothing")],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.startswith("mfd-replay: ")
 
 
 def test_the_suite_bag_is_complete_and_replay_refuses_one_with_a_gap(suite_run, tmp_path):
-    from mfd_coordinator.bags.storage import BagWriter, read_bag
+    from mfd_bags.storage import BagWriter, read_bag
 
     p, out = suite_run
     summary = json.loads((out / "summary.json").read_text())
@@ -103,7 +103,7 @@ def test_the_suite_bag_is_complete_and_replay_refuses_one_with_a_gap(suite_run, 
             w.add_topic(m.topic, bag.qos[m.topic])
         w.write(m.topic, m.timestamp_ns, m.cdr)
     w.close()
-    c = subprocess.run([PY, "-m", "mfd_coordinator.bags.replay", "coordinator", str(gap), "--json"],
+    c = subprocess.run([PY, "-m", "mfd_bags.replay", "coordinator", str(gap), "--json"],
                        capture_output=True, text=True, timeout=120)
     assert c.returncode == 2 and c.stderr.strip() == "mfd-replay: bag incomplete: command: step 2 missing", c.stderr
 
@@ -120,7 +120,7 @@ def test_replay_play_republishes_the_bag_to_another_process(suite_run):
     try:
         got = []
         ros.node("listener").create_subscription(String, "/mfd/command", lambda m: got.append(m.data), 100)
-        p = subprocess.Popen([PY, "-m", "mfd_coordinator.bags.replay", "play", str(out / "bag"), "--rate", "0",
+        p = subprocess.Popen([PY, "-m", "mfd_bags.replay", "play", str(out / "bag"), "--rate", "0",
                               "--topics", "/mfd/command", "--wait-subscribers", "1"],
                              env=ros_env(ros.domain_id), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         ros.spin_until(lambda: len(got) >= len(want) or p.poll() is not None and p.returncode != 0, 30.0)

@@ -1,7 +1,7 @@
 import numpy as np
 
-from mfd_sim.network import load_network
-from mfd_sim.runner import run_plant
+from mfd_model.network import load_network
+from mfd_sim.plant import run_plant
 
 
 def test_default_case_plant_conserves_vehicles():

@@ -6,9 +6,9 @@ import pytest
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.problem import ProblemSettings, build_problem
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
-from mfd_sim.model import demand_series
-from mfd_sim.network import load_network
-from mfd_sim.runner import run_plant
+from mfd_model.demand import demand_series
+from mfd_model.network import load_network
+from mfd_sim.plant import run_plant
 
 H = 5
 

@@ -5,8 +5,8 @@ import pytest
 
 pytest.importorskip("libsumo")
 
-from mfd_sim.network import ConfigError, load_network, network_from_dict  # noqa: E402
-from mfd_sim.sumo.calibration import (  # noqa: E402
+from mfd_model.network import ConfigError, load_network, network_from_dict  # noqa: E402
+from mfd_sim.sumo.calibration import (
     calibrate,
     calibrated_network_dict,
     calibration_figure,
@@ -74,7 +74,7 @@ def test_calibration_of_the_small_case_writes_a_loadable_network_and_a_figure(tm
 
 
 def test_calibration_spreads_routes_over_every_shortest_path():
-    from mfd_sim.command import validate_command
+    from mfd_model.command import validate_command
     from mfd_sim.sumo.calibration import spread_command
 
     net = load_network()

@@ -7,8 +7,8 @@ import yaml
 
 pytest.importorskip("libsumo")
 
-from mfd_coordinator.experiments.outputs import COLUMNS  # noqa: E402
-from mfd_coordinator.experiments.sumo_cli import main  # noqa: E402
+from mfd_experiments.outputs import COLUMNS  # noqa: E402
+from mfd_experiments.sumo_cli import main  # noqa: E402
 from sumo_cases import small_net_dict  # noqa: E402
 
 
@@ -94,9 +94,9 @@ def test_scenario_uncertainty_on_sumo_keeps_the_observation_sources_and_names_th
 
 
 def test_a_run_that_raises_comes_back_as_its_failed_row_on_either_plant():
-    from mfd_coordinator.experiments.runs import RunSpec
-    from mfd_coordinator.experiments.sumo_runs import SumoRuns, mfd_runs
-    from mfd_sim.network import network_from_dict
+    from mfd_experiments.runs import RunSpec
+    from mfd_experiments.sumo_runs import SumoRuns, mfd_runs
+    from mfd_model.network import network_from_dict
 
     net = network_from_dict(small_net_dict())
     for execute, spec in ((SumoRuns({}), RunSpec("short", "proposed", "sumo")),  # no SUMO files for it

@@ -8,8 +8,8 @@ pytest.importorskip("libsumo")
 from mfd_coordinator.coordinator import Coordinator, controller  # noqa: E402
 from mfd_coordinator.lp.problem import ProblemSettings  # noqa: E402
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode  # noqa: E402
+from mfd_model.runner import run  # noqa: E402
 from mfd_msgs_py import command_gate, start_gate  # noqa: E402
-from mfd_sim.runner import run  # noqa: E402
 from mfd_sim.simulator_node import SimulatorNode  # noqa: E402
 from mfd_sim.sumo.bridge import SumoPlant  # noqa: E402
 from mfd_sim.sumo.scenario import GridLayout, build_scenario  # noqa: E402
@@ -49,16 +49,16 @@ def test_mfd_suite_with_the_sumo_plant_runs_three_processes_and_records_the_sumo
 
     import numpy as np
 
-    from mfd_coordinator.bags.evaluate import decode_run
-    from mfd_coordinator.bags.storage import read_bag
-    from mfd_sim.messages import dims_of
+    from mfd_bags.evaluate import decode_run
+    from mfd_bags.storage import read_bag
+    from mfd_model.messages import dims_of
     from ros_harness import fresh_domain_id, ros_env
 
     config, params, out = tmp_path / "small.yaml", tmp_path / "sumo.params.yaml", tmp_path / "out"
     config.write_text(yaml.safe_dump(small_net_dict()))
     params.write_text(yaml.safe_dump({"simulator": {"ros__parameters": {"sumo_block": 2, "sumo_spacing_m": 150.0,
                                                                         "seed": 5}}}))
-    p = subprocess.run([sys.executable, "-m", "mfd_coordinator.bringup.suite", "--params-file", str(params),
+    p = subprocess.run([sys.executable, "-m", "mfd_bringup.suite", "--params-file", str(params),
                         "--config", str(config), "--plant", "sumo", "--horizon", str(H), "--out", str(out),
                         "--json", "--timeout", "120", "--domain-id", str(fresh_domain_id())],
                        capture_output=True, text=True, timeout=240, env=ros_env(0))

@@ -8,8 +8,8 @@ import pytest
 pytest.importorskip("libsumo")
 sumolib = pytest.importorskip("sumolib")
 
-from mfd_sim.model import demand_at  # noqa: E402
-from mfd_sim.network import ConfigError, load_network, network_from_dict  # noqa: E402
+from mfd_model.demand import demand_at  # noqa: E402
+from mfd_model.network import ConfigError, load_network, network_from_dict  # noqa: E402
 from mfd_sim.sumo.scenario import GridLayout, build_scenario, generate_trips, grid_shape, write_gui_config  # noqa: E402
 from sumo_cases import small_net  # noqa: E402
 

@@ -14,10 +14,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from mfd_coordinator.experiments import cli, outputs, runs, summary
-from mfd_coordinator.experiments.runs import RunSpec
-from mfd_sim.network import network_from_dict
-from mfd_sim.uncertainty import Uncertainty
+from mfd_experiments import cli, outputs, runs, summary
+from mfd_experiments.runs import RunSpec
+from mfd_model.network import network_from_dict
+from mfd_model.uncertainty import Uncertainty
 from test_experiments import PNG_SIGNATURE, tiny_dict, write_tiny_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.process]

@@ -1,4 +1,4 @@
-"""The sources of uncertainty (mfd_sim.uncertainty): what they draw, their seeds, and that zero noise is no noise."""
+"""The sources of uncertainty (mfd_sim.world): what they draw, their seeds, and that zero noise is no noise."""
 
 from __future__ import annotations
 
@@ -8,21 +8,15 @@ import re
 import numpy as np
 import pytest
 
-from mfd_coordinator.experiments.outputs import MODEL_COLUMNS
-from mfd_coordinator.experiments.runs import RunSpec, execute_run
-from mfd_sim.model import demand_at, demand_series, sending_flow
-from mfd_sim.network import grid_network_dict, load_network, network_from_dict
+from mfd_experiments.outputs import MODEL_COLUMNS
+from mfd_experiments.runs import RunSpec, execute_run
+from mfd_model.demand import demand_at, demand_series
+from mfd_model.laws import sending_flow
+from mfd_model.network import grid_network_dict, load_network, network_from_dict
+from mfd_model.runner import run
+from mfd_model.uncertainty import Uncertainty
 from mfd_sim.plant import Plant
-from mfd_sim.runner import run
-from mfd_sim.uncertainty import (
-    Observation,
-    UncertainPlant,
-    Uncertainty,
-    drawn_demand,
-    lognormal_factor,
-    plant_network,
-    stream,
-)
+from mfd_sim.world import Observation, UncertainPlant, drawn_demand, lognormal_factor, plant_network, stream
 
 NET = load_network()
 HEAVY = NET.scenario("heavy")
@@ -65,7 +59,7 @@ def test_a_scenario_of_the_network_file_sets_sources_and_the_command_line_wins()
     ({"mfd_scale": ["a", 1, 1]}, "scenarios.s.uncertainty.mfd_scale: three factors > 0"),
 ])
 def test_a_bad_source_in_the_network_file_is_refused_naming_it(entry, message):
-    from mfd_sim.network import ConfigError
+    from mfd_model.network import ConfigError
 
     with pytest.raises(ConfigError, match=re.escape(message)):
         network_from_dict(small_net_dict(**entry))

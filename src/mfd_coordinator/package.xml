@@ -2,22 +2,20 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>mfd_coordinator</name>
-  <version>0.1.0</version>
+  <version>0.2.0</version>
   <description>Convex optimal-control coordinator (LP, rolling horizon) for regional traffic with EV charging, and its ROS 2 node.</description>
   <maintainer email="maintainers@mfd-coordinator.org">mfd-coordinator maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
-  <exec_depend>mfd_msgs_py</exec_depend>
-  <exec_depend>mfd_sim</exec_depend>
-  <!-- the launch file; rosbags (bags) has no rosdep key: it comes from PyPI -->
-  <exec_depend>launch</exec_depend>
-  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-cvxpy-pip</exec_depend>
+  <exec_depend>python3-clarabel-pip</exec_depend>
+  <exec_depend>python3-highspy-pip</exec_depend>
+  <exec_depend>mfd_model</exec_depend>
+  <exec_depend>mfd_msgs_py</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

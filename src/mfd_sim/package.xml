@@ -2,17 +2,16 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>mfd_sim</name>
-  <version>0.1.0</version>
-  <description>Regional MFD traffic and EV-charging model core and plant simulator node.</description>
+  <version>0.2.0</version>
+  <description>The plant simulator of the regional network (MFD plant, uncertainty, SUMO microsimulation) and its ROS 2 node.</description>
   <maintainer email="maintainers@mfd-coordinator.org">mfd-coordinator maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
-  <exec_depend>mfd_msgs_py</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-pydantic</exec_depend>
+  <exec_depend>mfd_model</exec_depend>
+  <exec_depend>mfd_msgs_py</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,6 +1,6 @@
 """Offline re-evaluation of a recorded run (no ROS): metrics again, or the coordinator again.
 
-* `recorded_metrics`: the run's metrics (`mfd_sim.metrics.summarise`) from the
+* `recorded_metrics`: the run's metrics (`mfd_model.metrics.summarise`) from the
   recorded metrics messages, with each step's demand from the cumulative
   ``requested`` counter of consecutive recorded states;
 * `rerun_coordinator`: a fresh `Coordinator` answers every recorded state, in
@@ -16,11 +16,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mfd_coordinator.bags.storage import Bag
+from mfd_bags.storage import Bag
 from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_coordinator.ros.command_worker import covering_forecast, status_text
+from mfd_model.command import COMMAND_FIELDS
+from mfd_model.messages import command_from_msg, state_from_msg
+from mfd_model.metrics import RunMetrics, summarise
+from mfd_model.network import Network
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     FORECAST_TOPIC,
@@ -36,10 +40,6 @@ from mfd_msgs_py import (
     decode_metrics,
     decode_state,
 )
-from mfd_sim.command import COMMAND_FIELDS
-from mfd_sim.messages import command_from_msg, state_from_msg
-from mfd_sim.metrics import RunMetrics, summarise
-from mfd_sim.network import Network
 
 _DECODERS = {
     STATE_TOPIC: decode_state,

@@ -14,7 +14,7 @@ import time
 from rclpy.duration import Duration
 from std_msgs.msg import String
 
-from mfd_coordinator.bags.storage import Bag, rclpy_profile
+from mfd_bags.storage import Bag, rclpy_profile
 
 
 class BagPlayer:

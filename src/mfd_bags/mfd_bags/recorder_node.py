@@ -20,8 +20,8 @@ from rclpy.node import Node
 from rosbags.rosbag2 import WriterError
 from std_msgs.msg import String
 
-from mfd_coordinator.bags.evaluate import decode_run, gaps_text, missing_steps
-from mfd_coordinator.bags.storage import BagWriter, qos_from_rclpy, qos_from_spec, read_bag
+from mfd_bags.evaluate import decode_run, gaps_text, missing_steps
+from mfd_bags.storage import BagWriter, qos_from_rclpy, qos_from_spec, read_bag
 from mfd_msgs_py import TOPIC_QOS, qos_profile
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
 

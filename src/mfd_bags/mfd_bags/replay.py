@@ -16,12 +16,12 @@ import sys
 
 from rosbags.rosbag2 import ReaderError
 
-from mfd_coordinator.bags.evaluate import decode_run, gaps_text, missing_steps, recorded_metrics, rerun_coordinator
-from mfd_coordinator.bags.storage import read_bag
+from mfd_bags.evaluate import decode_run, gaps_text, missing_steps, recorded_metrics, rerun_coordinator
+from mfd_bags.storage import read_bag
 from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
+from mfd_model.messages import dims_of
+from mfd_model.network import ConfigError, load_network
 from mfd_msgs_py import TOPIC_QOS
-from mfd_sim.messages import dims_of
-from mfd_sim.network import ConfigError, load_network
 
 PROG = "mfd-replay"
 
@@ -92,7 +92,7 @@ def play(args, ros_argv: list[str]) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from mfd_coordinator.bags.player import BagPlayer
+    from mfd_bags.player import BagPlayer
 
     bag = read_bag(args.bag, set(args.topics) if args.topics else None)
     rclpy.init(args=[PROG, *ros_argv])

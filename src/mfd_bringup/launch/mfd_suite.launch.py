@@ -1,9 +1,9 @@
 """Simulator, coordinator and (optionally) the recorder, for a ROS 2 install.
 
-    ros2 launch mfd_coordinator mfd_suite.launch.py [params_file:=/abs/path.yaml] [record:=true]
+    ros2 launch mfd_bringup mfd_suite.launch.py [params_file:=/abs/path.yaml] [record:=true]
         [bag_path:=/abs/bag_dir]
 
-`params_file` defaults to the installed share/mfd_coordinator/config/suite.params.yaml
+`params_file` defaults to the installed share/mfd_bringup/config/suite.params.yaml
 (the default case), as nav2_bringup does with its parameters.
 
 The run ends when the simulator does (its exit_on_done), which shuts the
@@ -40,7 +40,7 @@ def _nodes(context):
                                            on_exit=[EmitEvent(event=Shutdown(reason="simulation over"))])),
     ]
     if record:
-        actions.insert(0, Node(package="mfd_coordinator", executable="recorder", name="recorder",
+        actions.insert(0, Node(package="mfd_bags", executable="recorder", name="recorder",
                                parameters=files + ([{"bag_path": bag_path}] if bag_path else []), output="screen"))
     return actions
 
@@ -49,7 +49,7 @@ def _installed_params() -> str:
     try:
         from ament_index_python.packages import get_package_share_directory
 
-        return os.path.join(get_package_share_directory("mfd_coordinator"), "config", "suite.params.yaml")
+        return os.path.join(get_package_share_directory("mfd_bringup"), "config", "suite.params.yaml")
     except (ImportError, LookupError, OSError):  # no ament index (a pip install): the nodes' own defaults
         return ""
 

@@ -23,14 +23,14 @@ from pathlib import Path
 
 import yaml
 
-from mfd_coordinator.bags.evaluate import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
-from mfd_coordinator.bags.storage import read_bag
-from mfd_coordinator.bringup.processes import Child, wait_any
+from mfd_bags.evaluate import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
+from mfd_bags.storage import read_bag
+from mfd_bringup.processes import Child, wait_any
 from mfd_coordinator.lp.problem import STRATEGIES
+from mfd_model.messages import dims_of
+from mfd_model.network import ConfigError, load_network
 from mfd_msgs_py import command_gate, start_gate
 from mfd_msgs_py.domains import ros_env
-from mfd_sim.messages import dims_of
-from mfd_sim.network import ConfigError, load_network
 
 PROG = "mfd-suite"
 DRAIN_S = 1.0  # after the simulator ends: the last messages reach the recorder
@@ -91,7 +91,7 @@ def _file_param(path: str | None, node: str, name: str):
     return None
 
 
-NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.ros.coordinator_node", "mfd_coordinator.bags.recorder_node")
+NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.ros.coordinator_node", "mfd_bags.recorder_node")
 
 
 def check_children(children: dict, params_file: str | None) -> None:
@@ -160,7 +160,7 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         sim["forecast_steps"] = max(60, args.horizon)  # the coordinator must see its whole horizon
     children = {}
     if record:
-        children["recorder"] = ("mfd_coordinator.bags.recorder_node", {"bag_path": str(out / "bag")})
+        children["recorder"] = ("mfd_bags.recorder_node", {"bag_path": str(out / "bag")})
     children["coordinator"] = ("mfd_coordinator.ros.coordinator_node", coord)
     children["simulator"] = ("mfd_sim.simulator_node", sim)
     return children
@@ -214,7 +214,7 @@ def print_summary(summary: dict, file=sys.stdout) -> None:
 
 def packaged_params(name: str = "suite.params.yaml") -> Path:
     """An installed parameter file (found by importlib.resources: pip, editable and colcon installs)."""
-    return Path(str(resources.files("mfd_coordinator.bringup") / "config" / name))
+    return Path(str(resources.files("mfd_bringup") / "config" / name))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,8 +11,8 @@ raises: the coordinator keeps the previous plan and returns its next step
 default command.  The `StepStatus` returned with each command tells the
 caller which happened.
 
-The runs here go through `mfd_sim.runner.run`, the one run loop, with the
-coordinator as its controller (`controller`).
+`controller` makes a coordinator the controller of `mfd_model.runner.run`,
+the one run loop; the runs on a plant are in `mfd_experiments.closed_loop`.
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
 from mfd_coordinator.lp.problem import CoordinatorProblem, ProblemSettings, build_problem
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
-from mfd_sim.command import default_command
-from mfd_sim.metrics import RunMetrics
-from mfd_sim.model import demand_series
-from mfd_sim.network import Network, Scenario
-from mfd_sim.plant import Plant, PlantState, StepRecord
-from mfd_sim.runner import Decision, RunTrace, Steppable, run
+from mfd_model.command import default_command
+from mfd_model.demand import demand_series
+from mfd_model.metrics import RunMetrics
+from mfd_model.network import Network, Scenario
+from mfd_model.runner import Decision, RunTrace
+from mfd_model.state import PlantState, StepRecord
 
 
 @dataclass
@@ -149,7 +149,7 @@ class Coordinator:
         """This step's command and its `StepStatus` (a new plan's first step, a held plan's, a fallback).
 
         `forecast`: the demand from `state.step` over the horizon
-        (`mfd_sim.model.demand_series`).  Solver failure never raises: the
+        (`mfd_model.demand.demand_series`).  Solver failure never raises: the
         previous plan's next step while it lasts ("fallback-plan"), then the
         default command ("default").
         """
@@ -178,11 +178,11 @@ Observe = Callable[[PlantState, np.ndarray], tuple[PlantState, np.ndarray]]
 
 
 def controller(coord: Coordinator, scenario: Scenario, observe: Observe | None = None):
-    """`coord` as `mfd_sim.runner.run`'s controller, forecasting the scenario's demand profile.
+    """`coord` as `mfd_model.runner.run`'s controller, forecasting the scenario's demand profile.
 
     `observe(state, forecast) -> (state, forecast)`: what the coordinator is
     given instead of the plant's state and the exact profile (measurement
-    noise, forecast error: `mfd_sim.uncertainty.Observation`); None: those.
+    noise, forecast error: `mfd_sim.world.Observation`); None: those.
     """
 
     def decide(state: PlantState) -> Decision:
@@ -228,32 +228,6 @@ def result_of(trace: RunTrace, coord: Coordinator) -> ClosedLoopResult:
                             _solve_times(trace.reports))
 
 
-def run_closed_loop(
-    net: Network,
-    scenario: Scenario,
-    problem: ProblemSettings | None = None,
-    solver: SolverSettings | None = None,
-    control_period: int = 1,
-    execution: str = "predicted",
-    max_steps: int | None = None,
-    on_step=None,
-    coordinator: Coordinator | None = None,
-    plant: Steppable | None = None,
-    observe: Observe | None = None,
-) -> ClosedLoopResult:
-    """Rolling horizon on the plant: measure, solve every `control_period` steps, apply.
-
-    From an empty network until every vehicle has exited (or `max_steps`);
-    `on_step(record, status)` after every step.  `coordinator`, if given,
-    replaces the one built from the settings; `plant` (default: `Plant(net,
-    scenario)`, empty) and `observe` (see `controller`) put the coordinator
-    in a world that is not its model (`mfd_sim.uncertainty`).
-    """
-    coord = coordinator or Coordinator(net, problem, solver, control_period, execution)
-    plant = plant if plant is not None else Plant(net, scenario)
-    return result_of(run(plant, controller(coord, scenario, observe), max_steps, on_step), coord)
-
-
 # An open-loop plan is one large solve with no sampling interval to meet and no
 # re-solve to warm-start: HiGHS's interior point without crossover. Measured on the
 # default case at H = 180 (251k variables), two solves at a time: light / proposed 57
@@ -269,25 +243,3 @@ def open_loop_coordinator(net: Network, strategy: str, horizon: int | None, solv
     """
     problem = ProblemSettings(horizon=horizon or net.max_steps, strategy=strategy, fulfilment="hard")
     return Coordinator(net, problem, solver or OPEN_LOOP_SOLVER, control_period=None)
-
-
-def run_open_loop(
-    net: Network,
-    scenario: Scenario,
-    strategy: str = "proposed",
-    horizon: int | None = None,
-    solver: SolverSettings | None = None,
-    on_step=None,
-    plant: Steppable | None = None,
-    observe: Observe | None = None,
-) -> ClosedLoopResult:
-    """One solve over the whole run (demand known, hard EV fulfilment), its plan executed on the plant.
-
-    `horizon` defaults to the run length `max_run_min`: every EV that
-    requested entry must be connected by its end (eq. C_fulfillment).  After
-    the plan ends the plant gets its default command.  `plant`, `observe`:
-    as in `run_closed_loop`.
-    """
-    coord = open_loop_coordinator(net, strategy, horizon, solver)
-    plant = plant if plant is not None else Plant(net, scenario)
-    return result_of(run(plant, controller(coord, scenario, observe), None, on_step), coord)

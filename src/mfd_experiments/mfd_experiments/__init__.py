@@ -5,9 +5,9 @@ metrics table, recomputation from trajectories, provenance), `figures` (PNG
 figures), `cli` (the two commands).  Usage: docs/experiments.md.
 """
 
-from mfd_coordinator.experiments.cli import compare_rows, main, recompute_rows, report_main
-from mfd_coordinator.experiments.outputs import metrics_from_trajectory
-from mfd_coordinator.experiments.runs import RunSpec, execute_run, run_all
+from mfd_experiments.cli import compare_rows, main, recompute_rows, report_main
+from mfd_experiments.outputs import metrics_from_trajectory
+from mfd_experiments.runs import RunSpec, execute_run, run_all
 
 __all__ = [
     "RunSpec",

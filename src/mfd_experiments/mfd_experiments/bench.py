@@ -31,7 +31,7 @@ SINGLE_SOLVE_LIMIT_S = 120.0
 
 
 def _states(net, scenario, first: int, count: int):
-    from mfd_sim.runner import run_plant
+    from mfd_sim.plant import run_plant
 
     _, _, plant = run_plant(net, scenario, max_steps=first)
     states = [plant.state.copy()]
@@ -57,8 +57,8 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
         from mfd_coordinator.lp.plan import PlannedCommands
         from mfd_coordinator.lp.problem import ProblemSettings, build_problem
         from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
-        from mfd_sim.model import demand_series
-        from mfd_sim.network import grid_network_dict, load_network, network_from_dict
+        from mfd_model.demand import demand_series
+        from mfd_model.network import grid_network_dict, load_network, network_from_dict
 
         net = load_network() if grid == (4, 4) else network_from_dict(grid_network_dict(*grid))
         sc = net.scenario("heavy")
@@ -101,9 +101,9 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None)
         from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
         from mfd_coordinator.lp.problem import ProblemSettings
         from mfd_coordinator.lp.solvers import SolverSettings
-        from mfd_sim.network import load_network, packaged_config
+        from mfd_model.network import load_network, packaged_config
+        from mfd_model.runner import run
         from mfd_sim.plant import Plant
-        from mfd_sim.runner import run
 
         net = load_network(packaged_config(config) if config else None)
         sc = net.scenario("heavy")
@@ -138,8 +138,8 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None)
 
 def _grid_of(config: str) -> tuple[int, int]:
     """(rows, cols) of a packaged network file's grid, for the table; (regions, 1) if it is none."""
-    from mfd_coordinator.experiments.figures import grid_shape
-    from mfd_sim.network import load_network, packaged_config
+    from mfd_experiments.figures import grid_shape
+    from mfd_model.network import load_network, packaged_config
 
     net = load_network(packaged_config(f"{config}.yaml"))
     return grid_shape(net) or (net.n_regions, 1)

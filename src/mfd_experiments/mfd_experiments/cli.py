@@ -26,8 +26,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from mfd_coordinator.coordinator import OPEN_LOOP_SOLVER
-from mfd_coordinator.experiments import figures as figs
-from mfd_coordinator.experiments.outputs import (
+from mfd_coordinator.lp.plan import EXECUTIONS
+from mfd_coordinator.lp.problem import CLEARANCE, DEFAULT_HORIZON, STRATEGIES, ProblemSettings
+from mfd_coordinator.lp.solvers import CROSSOVER, ROUTES, SolverSettings
+from mfd_experiments import figures as figs
+from mfd_experiments.outputs import (
     CONFIG_COPY,
     MODEL_COLUMNS,
     code_fingerprint,
@@ -47,14 +50,11 @@ from mfd_coordinator.experiments.outputs import (
     write_json,
     write_metrics,
 )
-from mfd_coordinator.experiments.runs import EXECUTORS, MODES, RunOutput, RunSpec, run_all, seed_everything
-from mfd_coordinator.experiments.summary import write_summary
-from mfd_coordinator.lp.plan import EXECUTIONS
-from mfd_coordinator.lp.problem import CLEARANCE, DEFAULT_HORIZON, STRATEGIES, ProblemSettings
-from mfd_coordinator.lp.solvers import CROSSOVER, ROUTES, SolverSettings
-from mfd_sim.network import ConfigError, load_network, packaged_config
-from mfd_sim.uncertainty import DEMAND_NOISES, Uncertainty
-from mfd_sim.uncertainty import SETTINGS as UNCERTAINTY_SETTINGS
+from mfd_experiments.runs import EXECUTORS, MODES, RunOutput, RunSpec, run_all, seed_everything
+from mfd_experiments.summary import write_summary
+from mfd_model.network import ConfigError, load_network, packaged_config
+from mfd_model.uncertainty import DEMAND_NOISES, Uncertainty
+from mfd_model.uncertainty import SETTINGS as UNCERTAINTY_SETTINGS
 
 DEFAULT_CONTROL_PERIOD = 1
 
@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "same for every strategy; writes summary.csv / summary.md / paired.csv and spread.png (default 1)")
     unc = ap.add_argument_group(
         "uncertainty (all off unless the network file's scenario sets them, which these override; "
-        "docs/experiments.md, mfd_sim/uncertainty.py)")
+        "docs/experiments.md, mfd_sim/world.py)")
     unc.add_argument("--demand-noise", choices=DEMAND_NOISES,
                      help="arrivals per step and (o, d, l): Poisson counts around the profile, or the profile times a "
                      "lognormal factor of relative noise --demand-cv (default none)")

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch, Wedge  # noqa: E402
 
-from mfd_sim.network import Network  # noqa: E402
+from mfd_model.network import Network  # noqa: E402
 
 STRATEGY_LABEL = {"proposed": "Proposed", "wdm": "WDM", "nc": "NC", "sp": "SP"}
 STRATEGY_COLOUR = {"proposed": "#1f77b4", "wdm": "#ff7f0e", "nc": "#2ca02c", "sp": "#d62728"}

@@ -24,11 +24,12 @@ from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, controlle
 from mfd_coordinator.lp.plan import Plan
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
-from mfd_sim.command import PlantCommand
-from mfd_sim.model import sending_flow
-from mfd_sim.network import Network, Scenario
-from mfd_sim.plant import Plant, PlantState, StepRecord, state_fields
-from mfd_sim.runner import run
+from mfd_model.command import PlantCommand
+from mfd_model.laws import sending_flow
+from mfd_model.network import Network, Scenario
+from mfd_model.runner import run
+from mfd_model.state import PlantState, StepRecord, state_fields
+from mfd_sim.plant import Plant
 
 
 def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarray) -> tuple[PlantState, StepRecord]:

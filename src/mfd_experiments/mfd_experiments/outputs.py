@@ -10,7 +10,7 @@ IndexMap of an output directory::
     DIR/*.png                                   figures (see figures.py)
 
 `metrics_from_trajectory` recomputes the model metrics of a row from its saved
-trajectory alone (independently of `mfd_sim.metrics.summarise`, which made the
+trajectory alone (independently of `mfd_model.metrics.summarise`, which made the
 table); `mfd-report --check` and the tests compare the two.
 """
 
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mfd_sim.runner import everyone_exited
+from mfd_model.runner import everyone_exited
 
 RUNS_DIR = "runs"
 CONFIG_COPY = "config.yaml"

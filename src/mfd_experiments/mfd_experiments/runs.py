@@ -23,15 +23,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
-from mfd_coordinator.coordinator import run_closed_loop, run_open_loop, tracking_errors
-from mfd_coordinator.experiments.outputs import FAILED_SOURCES, run_key, tracking_columns
+from mfd_coordinator.coordinator import tracking_errors
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
-from mfd_coordinator.lp_model import run_on_lp_model, run_open_loop_on_lp_model
-from mfd_sim.metrics import trajectory_arrays
-from mfd_sim.network import Network
-from mfd_sim.runner import everyone_exited
-from mfd_sim.uncertainty import Observation, UncertainPlant, Uncertainty
+from mfd_experiments.closed_loop import run_closed_loop, run_open_loop
+from mfd_experiments.lp_model import run_on_lp_model, run_open_loop_on_lp_model
+from mfd_experiments.outputs import FAILED_SOURCES, run_key, tracking_columns
+from mfd_model.metrics import trajectory_arrays
+from mfd_model.network import Network
+from mfd_model.runner import everyone_exited
+from mfd_model.uncertainty import Uncertainty
+from mfd_sim.world import Observation, UncertainPlant
 
 # mpc-lp / open-loop-lp: the same runs on the LP's own model instead of the plant (lp_model.py)
 MODES = ("mpc", "open-loop", "mpc-lp", "open-loop-lp")
@@ -54,7 +56,7 @@ class RunSpec:
     warm_iteration_limit: int | None = None  # route highs; None: the solver's default
     # a sweep of several replications numbers them (0, 1, ...); None: the one run of its kind
     replication: int | None = None
-    uncertainty: Uncertainty = field(default_factory=Uncertainty)  # mfd_sim.uncertainty; off by default
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)  # mfd_sim.world; off by default
     crossover: str = "choose"  # SolverSettings.crossover
     terminal_clearance: tuple[str, ...] = ProblemSettings.terminal_clearance  # mpc: ProblemSettings
 

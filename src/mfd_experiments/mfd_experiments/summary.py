@@ -2,7 +2,7 @@
 
 A sweep with ``--replications N`` runs every (scenario, strategy) N times
 with the seeds of replications 0..N-1, the same for every strategy (see
-`mfd_sim.uncertainty`), so the strategies of one replication met the same
+`mfd_sim.world`), so the strategies of one replication met the same
 demand and the same MFDs.  `paired_comparisons` uses that: the difference
 between a strategy and the reference in each replication, its mean and the
 95 % interval of that mean (Student's t, N - 1 degrees of freedom).  "better"

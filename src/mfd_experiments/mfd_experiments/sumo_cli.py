@@ -27,8 +27,10 @@ from pathlib import Path
 
 import yaml
 
-from mfd_coordinator.experiments.cli import UsageError, name_list, positive_float, positive_int
-from mfd_coordinator.experiments.outputs import (
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
+from mfd_coordinator.lp.solvers import ROUTES
+from mfd_experiments.cli import UsageError, name_list, positive_float, positive_int
+from mfd_experiments.outputs import (
     CONFIG_COPY,
     command_line,
     git_revision,
@@ -40,12 +42,10 @@ from mfd_coordinator.experiments.outputs import (
     write_json,
     write_metrics,
 )
-from mfd_coordinator.experiments.runs import RunSpec, run_all, seed_everything
-from mfd_coordinator.experiments.sumo_runs import NO_CONTROL, SumoRuns, mfd_runs
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
-from mfd_coordinator.lp.solvers import ROUTES
-from mfd_sim.network import ConfigError, load_network, packaged_config
-from mfd_sim.uncertainty import Uncertainty
+from mfd_experiments.runs import RunSpec, run_all, seed_everything
+from mfd_experiments.sumo_runs import NO_CONTROL, SumoRuns, mfd_runs
+from mfd_model.network import ConfigError, load_network, packaged_config
+from mfd_model.uncertainty import Uncertainty
 
 SUMO_STRATEGIES = (*STRATEGIES, NO_CONTROL)
 
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     tables = tables_text(rows)
     (out / "metrics.md").write_text(tables)
     if not args.no_figures:
-        from mfd_coordinator.experiments.sumo_figures import accumulation_figure, travel_times_figure
+        from mfd_experiments.sumo_figures import accumulation_figure, travel_times_figure
 
         for sc in args.scenarios:
             sumo_runs = {o.spec.strategy: o.trajectory for o in outputs if o.spec.scenario == sc and o.trajectory}

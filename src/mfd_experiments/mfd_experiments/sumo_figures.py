@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mfd_coordinator.experiments.figures import save_figure, strategy_colour
-from mfd_sim.network import Network
+from mfd_experiments.figures import save_figure, strategy_colour
+from mfd_model.network import Network
 from mfd_sim.sumo.scenario import grid_shape
 
 

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
-from mfd_coordinator.experiments.outputs import FAILED_SOURCES, tracking_columns
-from mfd_coordinator.experiments.runs import (
+from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
+from mfd_experiments.outputs import FAILED_SOURCES, tracking_columns
+from mfd_experiments.runs import (
     RunOutput,
     RunSpec,
     run_safely,
@@ -26,10 +27,9 @@ from mfd_coordinator.experiments.runs import (
     step_progress,
     world,
 )
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
-from mfd_sim.metrics import trajectory_arrays
+from mfd_model.metrics import trajectory_arrays
+from mfd_model.runner import everyone_exited, run
 from mfd_sim.plant import Plant
-from mfd_sim.runner import everyone_exited, run
 from mfd_sim.sumo.bridge import SumoPlant
 from mfd_sim.sumo.scenario import SumoScenario
 

@@ -29,8 +29,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .model import shortest_path_next_hop
-from .network import Network
+from mfd_model.laws import shortest_path_next_hop
+from mfd_model.network import Network
 
 SHARE_TOL = 1e-6
 

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from mfd_model.command import COMMAND_FIELDS, PlantCommand
+from mfd_model.network import Network
+from mfd_model.state import PlantState
 from mfd_msgs_py import MAX_OBJECTIVE, CommandMsg, Dims, StateMsg, encode_command, encode_forecast, encode_state
-
-from .command import COMMAND_FIELDS, PlantCommand
-from .network import Network
-from .plant import PlantState
 
 
 def dims_of(net: Network) -> Dims:

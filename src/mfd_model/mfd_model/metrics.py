@@ -1,4 +1,4 @@
-"""Run metrics (MODEL.md section 6), computed from the per-step records.
+"""Run metrics (docs/model.md §6), computed from the per-step records.
 
 Averages are per vehicle that requested entry: travel = time in the network,
 waiting = time in a pre-entry buffer plus time in a charging queue, total =
@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .network import Network
-from .plant import StepRecord
+from mfd_model.network import Network
+from mfd_model.state import StepRecord
 
 
 @dataclass

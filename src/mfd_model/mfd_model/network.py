@@ -77,7 +77,7 @@ class ScenarioEntry(_Strict):
     end_min: float = Field(gt=0)
     mean_veh_per_h: float = Field(ge=0, description="mean total demand over [0, end_min]")
     od_split: Literal["uniform"] | list[list[float]] = "uniform"
-    # the scenario's sources of uncertainty, by `mfd_sim.uncertainty.Uncertainty`'s names (it checks them)
+    # the scenario's sources of uncertainty, by `mfd_model.uncertainty.Uncertainty`'s names (it checks them)
     uncertainty: dict[str, Any] | None = None
 
     @model_validator(mode="after")
@@ -314,7 +314,7 @@ def network_from_dict(data: dict[str, Any], source: str = "network") -> Network:
                 fail(f"scenarios.{name}.od_split: shares must sum to 1 (they sum to {split.sum():.6g})")
         uncertainty = dict(sc.uncertainty or {})
         if uncertainty:
-            from .uncertainty import SETTINGS, Uncertainty  # it builds on this module
+            from mfd_model.uncertainty import SETTINGS, Uncertainty  # it builds on this module
 
             unknown = sorted(set(uncertainty) - set(SETTINGS))
             if unknown:
@@ -371,7 +371,7 @@ DEFAULT_CONFIG = "manhattan16.yaml"
 
 def packaged_config(name: str = DEFAULT_CONFIG) -> Path:
     """Path of a network file shipped with the package (works with pip, -e and colcon)."""
-    ref = importlib.resources.files("mfd_sim") / "config" / name
+    ref = importlib.resources.files("mfd_model") / "config" / name
     if not ref.is_file():
         raise ConfigError(f"config: no packaged network file {name!r}")
     return Path(str(ref))

@@ -10,10 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
-from .command import PlantCommand
-from .metrics import RunMetrics, summarise
-from .network import Network, Scenario
-from .plant import Plant, PlantState, StepRecord
+from mfd_model.command import PlantCommand
+from mfd_model.metrics import RunMetrics, summarise
+from mfd_model.network import Network, Scenario
+from mfd_model.state import PlantState, StepRecord
 
 EXITED_RTOL = 1e-6  # vehicles left, relative to those that requested entry, counted as none
 
@@ -39,9 +39,6 @@ class Decision:
     report: Any = None  # the controller's account of the step, kept per step (the coordinator's StepStatus)
 
 
-Controller = Callable[[PlantState], Decision]
-
-
 class Steppable(Protocol):
     """What `run` steps: the plant, or anything that advances a `PlantState` like it."""
 
@@ -50,6 +47,9 @@ class Steppable(Protocol):
     state: PlantState
 
     def step(self, command: PlantCommand | None = None) -> StepRecord: ...
+
+
+Controller = Callable[[PlantState], Decision]
 
 
 @dataclass
@@ -89,16 +89,3 @@ def run(
             on_step(rec, decision.report)
     trace.final_state = plant.state
     return trace
-
-
-def run_plant(
-    net: Network,
-    scenario: Scenario,
-    controller: Controller | None = None,
-    max_steps: int | None = None,
-    on_step: Callable[[StepRecord, Any], None] | None = None,
-) -> tuple[list[StepRecord], RunMetrics, Plant]:
-    """`run` on a new plant from an empty network; returns its records, metrics and the plant."""
-    plant = Plant(net, scenario)
-    trace = run(plant, controller, max_steps, on_step)
-    return trace.records, trace.metrics, plant

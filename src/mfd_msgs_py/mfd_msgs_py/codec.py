@@ -27,7 +27,7 @@ MAX_ABS = 1e9
 a billion vehicles, so a larger value is a unit or encoding bug, not data."""
 
 MAX_OBJECTIVE = 1e15
-"""The objective includes penalty weights (MODEL.md section 4), so it may
+"""The objective includes penalty weights (docs/model.md §4), so it may
 legitimately exceed MAX_ABS; it is informational, bounded only against garbage."""
 
 MAX_TEXT = 256

@@ -86,7 +86,7 @@ class Dims:
 
     @classmethod
     def from_network(cls, net, S: int | None = None) -> "Dims":
-        """Dims of an `mfd_sim.network.Network` (any object with the same attributes).
+        """Dims of an `mfd_model.network.Network` (any object with the same attributes).
 
         ``S`` defaults to the plant's release slots, max(1, tau_max); pass the
         state's ``release.shape[-1]`` if the plant was started with more.

@@ -73,7 +73,7 @@ class ForecastMsg(_Message):
 class CommandMsg(_Message):
     """Coordinator -> simulator: shares to apply in steps valid_from_step..valid_until_step.
 
-    Both ends are inclusive.  The arrays are `mfd_sim.command.PlantCommand`.
+    Both ends are inclusive.  The arrays are `mfd_model.command.PlantCommand`.
     Version 2 (perimeter metering): route, charge and exit are shares of each
     layer's sending flow and sum to *at most* 1 per (region, destination,
     group); the rest is held in the region (version 1 required a sum of 1).

@@ -6,8 +6,8 @@ import argparse
 import json
 import sys
 
-from .network import ConfigError, load_network
-from .runner import run_plant
+from mfd_model.network import ConfigError, load_network
+from mfd_sim.plant import run_plant
 
 
 def main(argv: list[str] | None = None) -> int:

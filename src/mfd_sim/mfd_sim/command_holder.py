@@ -3,7 +3,7 @@
 The simulator receives commands asynchronously; each covers the inclusive
 window valid_from_step..valid_until_step.  At step k the plant applies the
 command with the latest valid_from_step <= k whose window still covers k,
-else the plant's default command (MODEL.md section 6).  A command is checked
+else the plant's default command (docs/model.md §6).  A command is checked
 against the network (`validate_command`) when it arrives, so a bad one is
 refused with a reason and never reaches `Plant.step`.  So is a command whose
 window ended before the plant's current step (it could never apply), and,
@@ -15,11 +15,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mfd_model.command import PlantCommand, validate_command
+from mfd_model.messages import command_from_msg
+from mfd_model.network import Network
 from mfd_msgs_py import CommandMsg, Dims, MessageError, decode_command
-
-from .command import PlantCommand, validate_command
-from .messages import command_from_msg
-from .network import Network
 
 KEEP = 16  # commands kept; more than any sensible look-ahead of a coordinator
 

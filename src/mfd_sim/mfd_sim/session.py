@@ -14,16 +14,17 @@ from typing import Callable
 
 import numpy as np
 
+from mfd_model.demand import demand_series
+from mfd_model.messages import dims_of, forecast_text, state_text
+from mfd_model.metrics import RunMetrics, summarise
+from mfd_model.network import Network, Scenario
+from mfd_model.runner import run_is_over
+from mfd_model.state import InvariantViolation, StepRecord
+from mfd_model.uncertainty import Uncertainty
 from mfd_msgs_py import encode_metrics
-
-from .command_holder import CommandHolder
-from .messages import dims_of, forecast_text, state_text
-from .metrics import RunMetrics, summarise
-from .model import demand_series
-from .network import Network, Scenario
-from .plant import InvariantViolation, Plant, StepRecord
-from .runner import run_is_over
-from .uncertainty import Observation, UncertainPlant, Uncertainty
+from mfd_sim.command_holder import CommandHolder
+from mfd_sim.plant import Plant
+from mfd_sim.world import Observation, UncertainPlant
 
 
 @dataclass
@@ -55,7 +56,7 @@ class SimSession:
         self.scenario = scenario
         self.dims = dims_of(net)
         # the scenario's own sources (its network file's `uncertainty:`) unless given; drawn as
-        # mfd-experiment draws replication `replication` of `seed` (mfd_sim.uncertainty)
+        # mfd-experiment draws replication `replication` of `seed` (mfd_sim.world)
         self.uncertainty = Uncertainty.of_scenario(scenario) if uncertainty is None else uncertainty
         if self.uncertainty.active and seed < 0:
             raise ValueError(f"seed: must be >= 0 with uncertainty (it seeds the draws), got {seed}")

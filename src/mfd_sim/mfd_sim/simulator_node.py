@@ -27,11 +27,10 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from mfd_model.network import load_network
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
-
-from .network import load_network
-from .session import SimSession
+from mfd_sim.session import SimSession
 
 PROG = "simulator"
 DESCRIPTION = (
@@ -125,8 +124,8 @@ class SimulatorNode(Node):
                 "the MFD plant; this plant is the world itself)")
 
     def _sumo_plant(self, net, scenario):
-        from .sumo.bridge import SumoPlant
-        from .sumo.scenario import GridLayout, build_scenario
+        from mfd_sim.sumo.bridge import SumoPlant
+        from mfd_sim.sumo.scenario import GridLayout, build_scenario
 
         p = self.p
         directory = p.sumo_dir or tempfile.mkdtemp(prefix="mfd-sumo-")

@@ -1,4 +1,4 @@
-# ROS 2 parameters of the suite's nodes: the default case (MODEL.md section 7).
+# ROS 2 parameters of the suite's nodes: the default case (docs/model.md §7).
 #   ros2 run mfd_sim simulator --ros-args --params-file config/suite.params.yaml
 #   ros2 launch mfd_coordinator mfd_suite.launch.py params_file:=$PWD/config/suite.params.yaml
 #   mfd-suite --params-file config/suite.params.yaml

@@ -1,7 +1,7 @@
 """The coordinator's linear program: index map, problem, solver routes, plan -> command, inputs.
 
 * `layout`: the LP's index map (layers, edges, EV layers) and incidence matrices;
-* `problem`: the DPP problem in cvxpy (MODEL.md section 4), its settings and stages;
+* `problem`: the DPP problem in cvxpy (docs/model.md §4), its settings and stages;
 * `solvers`: the solver routes (HiGHS warm simplex by default) behind `LPSolver`;
 * `plan`: an LP solution turned into plant commands;
 * `inputs`: the LP's parameter values from a measured plant state and a forecast.

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from mfd_sim.network import Network
+from mfd_model.network import Network
 
 
 @dataclass(frozen=True, eq=False)

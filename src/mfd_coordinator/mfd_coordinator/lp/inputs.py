@@ -6,9 +6,9 @@ import numpy as np
 
 from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters, shortest_charge
-from mfd_sim.model import sending_flow
-from mfd_sim.network import Network
-from mfd_sim.plant import PlantState
+from mfd_model.laws import sending_flow
+from mfd_model.network import Network
+from mfd_model.state import PlantState
 
 
 def lp_parameters(net: Network, lay: IndexMap, state: PlantState, forecast: np.ndarray, horizon: int) -> LPParameters:

@@ -1,7 +1,7 @@
 """An optimal plan (LP solution) turned into plant commands, one per planned step.
 
 The plant sends from each layer (r, d, l) at most its sending flow S_rdl, its
-proportional share of the region's MFD outflow (`mfd_sim.model.sending_flow`),
+proportional share of the region's MFD outflow (`mfd_model.laws.sending_flow`),
 and holds what the command does not send.  So a planned flow becomes a share
 of S_rdl, not of the planned outflow: the plant then moves exactly the
 planned vehicles and holds the rest, as the plan does.
@@ -47,10 +47,10 @@ import numpy as np
 
 from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters
-from mfd_sim.command import PlantCommand, clamped_command, validate_command
-from mfd_sim.model import sending_flow
-from mfd_sim.network import Network
-from mfd_sim.plant import PlantState
+from mfd_model.command import PlantCommand, clamped_command, validate_command
+from mfd_model.laws import sending_flow
+from mfd_model.network import Network
+from mfd_model.state import PlantState
 
 ZERO_FLOW = 1e-6  # vehicles
 EXECUTIONS = ("predicted", "measured")

@@ -1,4 +1,4 @@
-"""The coordinator's linear program (MODEL.md section 4), built once in cvxpy.
+"""The coordinator's linear program (docs/model.md §4), built once in cvxpy.
 
 Units are vehicles and steps (not veh/h): every flow variable is the number of
 vehicles moved during one stage, every state the number present after it, and
@@ -11,14 +11,14 @@ A stage of Delta steps moves Delta times a step's flow bounds (capacities,
 the MFD), at the state of its start; its demand and known releases are those
 of its steps; an EV connected in a stage is released in the stage holding
 the step tau_l steps after that stage's start; and its state counts Delta
-times in the objective. With one-step stages this is MODEL.md's LP exactly.
+times in the objective. With one-step stages this is docs/model.md's LP exactly.
 
 The data that change from one solve to the next (initial state, demand
 forecast, release schedule of connected EVs) are `cp.Parameter`s that enter
 only the right-hand side, so the problem is DPP, the constraint matrix never
 changes, and a compiled problem is re-solved by setting values.
 
-Strategies (MODEL.md section 5) are restrictions added to the same program:
+Strategies (docs/model.md §5) are restrictions added to the same program:
 ``wdm`` penalises buffered vehicles heavily (the plant admits all it can),
 ``nc`` lets an EV charge only in its origin region and never cross a boundary
 before charging, ``sp`` allows flow only on shortest-path next hops.
@@ -33,9 +33,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from mfd_coordinator.lp.index_map import IndexMap, build_index_map
-from mfd_sim.command import sp_route_shares
-from mfd_sim.model import free_flow_steps
-from mfd_sim.network import Network
+from mfd_model.command import sp_route_shares
+from mfd_model.laws import free_flow_steps
+from mfd_model.network import Network
 
 CLEARANCE = ("regions", "buffers", "chargers")  # ProblemSettings.terminal_clearance
 STRATEGIES = ("proposed", "wdm", "nc", "sp")
@@ -77,12 +77,12 @@ class ProblemSettings:
     # step in the network costs.
     transfer_cost: float = 1e-3
     # An EV due to leave its charger whose region has no room stays connected one
-    # more step (the plant's rule, MODEL.md section 6 / plant step 5a). In the LP
+    # more step (the plant's rule, docs/model.md §6 / plant step 5a). In the LP
     # such a held release costs this many vehicle-steps per step: a last resort
     # that keeps the problem feasible from any measured state (a region near jam
     # density with known releases due would otherwise make it infeasible).
     held_release_weight: float = 1e6
-    # Terminal cost-to-go (MODEL.md section 4): every vehicle left at the horizon's
+    # Terminal cost-to-go (docs/model.md §4): every vehicle left at the horizon's
     # end costs a lower bound of its remaining time (charge still to do, free-flow
     # travel to its destination), so postponing anything past the horizon is
     # strictly worse than doing it now. Off only to measure what it does.
@@ -158,7 +158,7 @@ class LPParameters:
     release: np.ndarray  # (H, V) already connected EVs leaving the charger in each step
     unfulfilled0: float = 0.0  # S^d(0) - S^c(0)
     # (M,) what each layer can send in step 0: its sending flow S_rdl at the measured
-    # state (`mfd_sim.model.sending_flow`); None: no bound beyond the LP's own
+    # state (`mfd_model.laws.sending_flow`); None: no bound beyond the LP's own
     send0: np.ndarray | None = None
     # (S, R) EVs connected before step 0 still on a charger after step H + s, s < S
     # (the shortest charge); for the terminal clearance bound. None: none.
@@ -331,7 +331,7 @@ def restricted_columns(net: Network, lay: IndexMap, strategy: str) -> tuple[np.n
 
 
 def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem:
-    """The LP of MODEL.md section 4 for `net`, compiled once, with the measured state and forecast as parameters.
+    """The LP of docs/model.md §4 for `net`, compiled once, with the measured state and forecast as parameters.
 
     Its variables are per stage (`settings.stages`) and flattened per layer
     (`index_map.IndexMap`); the strategy's restrictions (section 5) and the

@@ -29,11 +29,11 @@ from typing import Callable, Iterable
 import numpy as np
 
 from mfd_coordinator.coordinator import Coordinator, StepStatus
+from mfd_model.command import PlantCommand
+from mfd_model.messages import command_text, dims_of, state_from_msg
+from mfd_model.network import Network
+from mfd_model.state import PlantState
 from mfd_msgs_py import Dims, decode_forecast, decode_state
-from mfd_sim.command import PlantCommand
-from mfd_sim.messages import command_text, dims_of, state_from_msg
-from mfd_sim.network import Network
-from mfd_sim.plant import PlantState
 
 FORECASTS_KEPT = 4  # forecasts are published every step; a few cover any reordering
 

@@ -19,9 +19,9 @@ from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
 from mfd_coordinator.ros.command_worker import CommandWorker
+from mfd_model.network import load_network
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
-from mfd_sim.network import load_network
 
 PROG = "coordinator"
 DESCRIPTION = (
@@ -30,7 +30,7 @@ DESCRIPTION = (
 )
 PARAMS = (
     Param("network_config", "", "network YAML file (the simulator's); empty: the packaged Manhattan grid"),
-    Param("strategy", "proposed", "control strategy (MODEL.md section 5)", STRATEGIES),
+    Param("strategy", "proposed", "control strategy (docs/model.md §5)", STRATEGIES),
     Param("horizon", DEFAULT_HORIZON, "prediction horizon H in steps", minimum=1),
     Param("control_period", 1, "re-solve every this many steps, executing the plan in between", minimum=1),
     Param("fine_steps", 0, "the LP's first stages of one step; the later ones are coarse_step steps long "

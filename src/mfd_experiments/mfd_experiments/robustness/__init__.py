@@ -5,10 +5,10 @@ rule they must follow), `report` (what each run reports), `cli` (the
 command).  The names a caller needs are re-exported here.
 """
 
-from mfd_coordinator.tools.robustness.cli import main
-from mfd_coordinator.tools.robustness.relay import HOLD_STEPS, CommandRelay, delay_fate, drop_fate, expected_sources
-from mfd_coordinator.tools.robustness.report import RunReport, conservation_gap, markdown
-from mfd_coordinator.tools.robustness.scenarios import (
+from mfd_experiments.robustness.cli import main
+from mfd_experiments.robustness.relay import HOLD_STEPS, CommandRelay, delay_fate, drop_fate, expected_sources
+from mfd_experiments.robustness.report import RunReport, conservation_gap, markdown
+from mfd_experiments.robustness.scenarios import (
     FAILURE_MODES,
     SCENARIOS,
     FailingSolver,

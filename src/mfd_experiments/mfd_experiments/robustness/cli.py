@@ -30,8 +30,8 @@ import json
 import sys
 from pathlib import Path
 
-from mfd_coordinator.tools.robustness.report import markdown
-from mfd_coordinator.tools.robustness.scenarios import SCENARIOS, run_all
+from mfd_experiments.robustness.report import markdown
+from mfd_experiments.robustness.scenarios import SCENARIOS, run_all
 
 PROG = "mfd-robustness"
 

@@ -2,7 +2,7 @@
 
 `CommandRelay` sits between the coordinator's remapped command topic and the
 simulator's; `expected_sources` is the documented rule of which command the
-simulator applies when commands come late or never (MODEL.md section 6,
+simulator applies when commands come late or never (docs/model.md §6,
 SCHEMAS.md), against which the relay runs are checked.
 """
 
@@ -35,7 +35,7 @@ class StepTrace:
 def expected_sources(fates: dict, steps: int, hold: int = HOLD_STEPS) -> list[tuple[int, str, int | None]]:
     """What the simulator applies at each step when the command for step i arrives `fates[i]` steps late (None: never).
 
-    The documented rule (MODEL.md section 6, SCHEMAS.md): the command computed
+    The documented rule (docs/model.md §6, SCHEMAS.md): the command computed
     for this step if it is there ("fresh"), else the latest earlier command
     whose window (hold steps) still covers the step ("held"), else the
     plant's default command.

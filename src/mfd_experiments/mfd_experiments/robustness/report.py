@@ -6,10 +6,10 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 
-from mfd_sim.metrics import summarise
-from mfd_sim.network import Network
-from mfd_sim.plant import StepRecord, trajectory_difference
-from mfd_sim.runner import everyone_exited
+from mfd_model.metrics import summarise
+from mfd_model.network import Network
+from mfd_model.runner import everyone_exited
+from mfd_model.state import StepRecord, trajectory_difference
 
 FAULT_KEYS = ("dropped", "delayed", "kills", "failed_solves", "restarts")  # what counts as an injected fault
 METRIC_KEYS = ("avg_total_min", "avg_travel_min", "avg_waiting_min", "total_time_spent_veh_h", "max_buffer_veh")

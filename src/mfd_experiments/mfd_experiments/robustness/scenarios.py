@@ -28,10 +28,11 @@ from typing import Callable
 import numpy as np
 import yaml
 
-from mfd_coordinator.coordinator import Coordinator, controller, run_closed_loop
+from mfd_coordinator.coordinator import Coordinator, controller
 from mfd_coordinator.lp.problem import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolveResult
-from mfd_coordinator.tools.robustness.relay import (
+from mfd_experiments.closed_loop import run_closed_loop
+from mfd_experiments.robustness.relay import (
     HOLD_STEPS,
     RAW_COMMAND_TOPIC,
     CommandRelay,
@@ -40,15 +41,16 @@ from mfd_coordinator.tools.robustness.relay import (
     drop_fate,
     expected_sources,
 )
-from mfd_coordinator.tools.robustness.report import FAULT_KEYS, METRIC_KEYS, RunReport, finish_report, pct, row_text
+from mfd_experiments.robustness.report import FAULT_KEYS, METRIC_KEYS, RunReport, finish_report, pct, row_text
+from mfd_model.command import default_command
+from mfd_model.messages import dims_of, state_from_msg
+from mfd_model.network import Network, grid_network_dict, load_network
+from mfd_model.runner import run
+from mfd_model.state import trajectory_difference
 from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC, decode_state
 from mfd_msgs_py.domains import ros_env
 from mfd_msgs_py.harness import RosHarness
-from mfd_sim.command import default_command
-from mfd_sim.messages import dims_of, state_from_msg
-from mfd_sim.network import Network, grid_network_dict, load_network
-from mfd_sim.plant import Plant, trajectory_difference
-from mfd_sim.runner import run, run_plant
+from mfd_sim.plant import Plant, run_plant
 
 LOCKSTEP_TIMEOUT_S = 60.0  # never reached by a solve here; the tool expires it when a command will not come
 SPIN_LIMIT_S = 120.0  # a run that takes longer than this is stuck
@@ -200,7 +202,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
     default command.  The new coordinator joins with a fresh `Coordinator`
     (cold solver) and answers the next state.
     """
-    from mfd_coordinator.bringup.processes import Child
+    from mfd_bringup.processes import Child
 
     t0 = time.monotonic()
     kill_at = kill_at if kill_at is not None else max(2, setup.baseline.metrics.steps // 3)

@@ -1,4 +1,4 @@
-# 144-region grid (12 x 12) for the real-time study: MODEL.md's regional parameters,
+# 144-region grid (12 x 12) for the real-time study: docs/model.md's regional parameters,
 # regions numbered row by row 1..144, 4-neighbour adjacency. 8 origins and 8
 # destinations on a lattice of stride 3, alternating like a checkerboard, so
 # every origin has destinations near and far. Demand per origin is that of the

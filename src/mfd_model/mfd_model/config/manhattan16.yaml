@@ -1,4 +1,4 @@
-# 16-region Manhattan grid of the paper's case study (MODEL.md section 7).
+# 16-region Manhattan grid of the paper's case study (docs/model.md §7).
 # Regions are numbered row by row 1..16 on a 4x4 grid, 4-neighbour adjacency.
 name: manhattan16
 sampling_time_s: 60          # T_s

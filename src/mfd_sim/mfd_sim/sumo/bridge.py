@@ -1,7 +1,7 @@
 """`SumoPlant`: SUMO stepped one sampling interval at a time, measured and commanded like the plant.
 
 It has the plant's shape (`net`, `scenario`, `state`, `step(command) -> StepRecord`), so
-`mfd_sim.runner.run` and the coordinator drive it unchanged.  No ROS.
+`mfd_model.runner.run` and the coordinator drive it unchanged.  No ROS.
 
 Every vehicle that requested entry is in exactly one place, kept in the bridge's own book
 and checked against SUMO every step:
@@ -47,10 +47,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..command import PlantCommand, clamped_command, default_command, outflow_share_sum, validate_command
-from ..model import sending_flow
-from ..plant import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
-from .scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
+from mfd_model.command import PlantCommand, clamped_command, default_command, outflow_share_sum, validate_command
+from mfd_model.laws import sending_flow
+from mfd_model.state import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
+from mfd_sim.sumo.scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
 
 BUFFER, PENDING, NETWORK, QUEUE, CHARGING, EXITED = "buffer", "pending", "network", "queue", "charging", "exited"
 QUEUE_PARK_S = 1e7  # a queued EV stays parked until the bridge releases it

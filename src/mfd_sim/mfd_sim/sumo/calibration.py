@@ -36,12 +36,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..command import PlantCommand, default_command
-from ..model import hop_distances
-from ..network import ConfigError, Network, network_from_dict
-from ..runner import Decision, run
-from .bridge import SumoPlant
-from .scenario import GridLayout, build_scenario
+from mfd_model.command import PlantCommand, default_command
+from mfd_model.laws import hop_distances
+from mfd_model.network import ConfigError, Network, network_from_dict
+from mfd_model.runner import Decision, run
+from mfd_sim.sumo.bridge import SumoPlant
+from mfd_sim.sumo.scenario import GridLayout, build_scenario
 
 MIN_CONGESTED = 3
 MIN_CROSSINGS = 20
@@ -250,7 +250,7 @@ def calibration_figure(path: str | Path, cal: Calibration) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .scenario import grid_shape
+    from mfd_sim.sumo.scenario import grid_shape
 
     net = cal.net
     rows, cols = grid_shape(net)

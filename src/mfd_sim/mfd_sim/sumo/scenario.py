@@ -2,7 +2,7 @@
 
 * `netgenerate` builds a grid of signalised intersections; each region of the network
   file is a `block` x `block` square of them (regions row by row from the north-west
-  corner, as in MODEL.md section 7).
+  corner, as in docs/model.md §7).
 * Regions are assigned by geometry: a junction belongs to the region whose square holds
   it; a street belongs to the region of the junction it starts from, so a boundary street
   (r -> j) is the last street of r, where a vehicle waits before it enters j.
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..model import demand_at
-from ..network import ConfigError, Network, Scenario
+from mfd_model.demand import demand_at
+from mfd_model.network import ConfigError, Network, Scenario
 
 CAR_TYPE = "car"
 EV_TYPE = "ev"
