@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mfd_coordinator.lp.problem import ProblemSettings, clearance_cuts
+from mfd_coordinator.lp.settings import ProblemSettings
+from mfd_coordinator.lp.terminal import clearance_cuts
 
 
 @dataclass

@@ -12,7 +12,7 @@ import pytest
 
 from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.coordinator import Coordinator, controller
-from mfd_coordinator.lp.problem import STRATEGIES, ProblemSettings
+from mfd_coordinator.lp.settings import STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolveResult, SolverSettings
 from mfd_experiments.closed_loop import run_closed_loop, run_open_loop
 from mfd_model.command import default_command, validate_command

@@ -26,15 +26,10 @@ from hypothesis import strategies as st
 from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import ZERO_FLOW, PlannedCommands
-from mfd_coordinator.lp.problem import (
-    CLEARANCE,
-    STRATEGIES,
-    LPParameters,
-    ProblemSettings,
-    build_problem,
-    clearance_cuts,
-)
+from mfd_coordinator.lp.problem import LPParameters, build_problem
+from mfd_coordinator.lp.settings import CLEARANCE, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
+from mfd_coordinator.lp.terminal import clearance_cuts
 from mfd_model.command import outflow_share_sum, validate_command
 from mfd_model.demand import demand_series
 from mfd_model.laws import sending_flow, shortest_path_next_hop

@@ -5,16 +5,10 @@ import pytest
 
 from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.inputs import lp_parameters
-from mfd_coordinator.lp.problem import (
-    ProblemSettings,
-    _release_matrix,
-    _shift_matrix,
-    build_problem,
-    stage_lengths,
-    stage_starts,
-    stage_sums,
-)
+from mfd_coordinator.lp.problem import build_problem
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver
+from mfd_coordinator.lp.stages import _release_matrix, _shift_matrix, stage_lengths, stage_starts, stage_sums
 from mfd_experiments.cli import main as experiment_main
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.network import network_from_dict

@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mfd_coordinator.lp.problem import ProblemSettings
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_experiments import robustness as rb
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.network import load_network

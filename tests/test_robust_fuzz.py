@@ -36,7 +36,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.lp.problem import ProblemSettings
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 from mfd_experiments.robustness import small_network_dict, write_network
 from mfd_model.command import default_command

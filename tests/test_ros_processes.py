@@ -11,7 +11,7 @@ import pytest
 
 from mfd_bags.evaluate import decode_run
 from mfd_bags.storage import read_bag
-from mfd_coordinator.lp.problem import ProblemSettings
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.messages import dims_of
 from mfd_model.network import load_network

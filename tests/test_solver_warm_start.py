@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from mfd_coordinator.lp.inputs import lp_parameters
-from mfd_coordinator.lp.problem import ProblemSettings, build_problem
+from mfd_coordinator.lp.problem import build_problem
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_model.demand import demand_series
 from mfd_model.network import load_network

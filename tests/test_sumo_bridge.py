@@ -10,7 +10,8 @@ from mfd_model.demand import demand_series  # noqa: E402
 from mfd_model.messages import dims_of, forecast_text, state_text  # noqa: E402
 from mfd_model.runner import Decision, run  # noqa: E402
 from mfd_msgs_py import decode_forecast, decode_state  # noqa: E402
-from mfd_sim.sumo.bridge import CHARGING, EXITED, NETWORK, SumoPlant  # noqa: E402
+from mfd_sim.sumo.bridge import SumoPlant  # noqa: E402
+from mfd_sim.sumo.fleet import CHARGING, EXITED, NETWORK  # noqa: E402
 from mfd_sim.sumo.scenario import GridLayout, build_scenario  # noqa: E402
 from sumo_cases import small_net  # noqa: E402
 

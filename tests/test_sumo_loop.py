@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("libsumo")
 
 from mfd_coordinator.coordinator import Coordinator, controller  # noqa: E402
-from mfd_coordinator.lp.problem import ProblemSettings  # noqa: E402
+from mfd_coordinator.lp.settings import ProblemSettings  # noqa: E402
 from mfd_model.runner import run  # noqa: E402
 from mfd_sim.sumo.bridge import SumoPlant  # noqa: E402
 from mfd_sim.sumo.scenario import GridLayout, build_scenario  # noqa: E402

@@ -6,7 +6,7 @@ import yaml
 pytest.importorskip("libsumo")
 
 from mfd_coordinator.coordinator import Coordinator, controller  # noqa: E402
-from mfd_coordinator.lp.problem import ProblemSettings  # noqa: E402
+from mfd_coordinator.lp.settings import ProblemSettings  # noqa: E402
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode  # noqa: E402
 from mfd_model.runner import run  # noqa: E402
 from mfd_msgs_py import command_gate, start_gate  # noqa: E402

@@ -26,7 +26,7 @@ import yaml
 from mfd_bags.evaluate import command_stats, decode_run, gaps_text, missing_steps, recorded_metrics
 from mfd_bags.storage import read_bag
 from mfd_bringup.processes import Child, wait_any
-from mfd_coordinator.lp.problem import STRATEGIES
+from mfd_coordinator.lp.settings import STRATEGIES
 from mfd_model.messages import dims_of
 from mfd_model.network import ConfigError, load_network
 from mfd_msgs_py import command_gate, start_gate

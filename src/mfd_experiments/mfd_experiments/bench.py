@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON
+from mfd_coordinator.lp.settings import DEFAULT_HORIZON
 from mfd_coordinator.lp.solvers import SolverSettings
 
 # A single solve of a far-from-warm state may take longer than the coordinator's
@@ -55,7 +55,8 @@ def _case(q, grid, horizon, route, reps, naive, time_limit, first_step):
     try:
         from mfd_coordinator.lp.inputs import lp_parameters
         from mfd_coordinator.lp.plan import PlannedCommands
-        from mfd_coordinator.lp.problem import ProblemSettings, build_problem
+        from mfd_coordinator.lp.problem import build_problem
+        from mfd_coordinator.lp.settings import ProblemSettings
         from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
         from mfd_model.demand import demand_series
         from mfd_model.network import grid_network_dict, load_network, network_from_dict
@@ -99,7 +100,7 @@ def _closed_loop_case(q, horizon, period, steps, route, time_limit, config=None)
     """Child process: the coordinator on the plant, as in the main job, timing every solve."""
     try:
         from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
-        from mfd_coordinator.lp.problem import ProblemSettings
+        from mfd_coordinator.lp.settings import ProblemSettings
         from mfd_coordinator.lp.solvers import SolverSettings
         from mfd_model.network import load_network, packaged_config
         from mfd_model.runner import run

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from mfd_coordinator.lp.index_map import IndexMap
-from mfd_coordinator.lp.problem import LPParameters, shortest_charge
+from mfd_coordinator.lp.problem import LPParameters
+from mfd_coordinator.lp.terminal import shortest_charge
 from mfd_model.laws import sending_flow
 from mfd_model.network import Network
 from mfd_model.state import PlantState

@@ -22,6 +22,11 @@ Strategies (docs/model.md §5) are restrictions added to the same program:
 ``wdm`` penalises buffered vehicles heavily (the plant admits all it can),
 ``nc`` lets an EV charge only in its origin region and never cross a boundary
 before charging, ``sp`` allows flow only on shortest-path next hops.
+
+Here: the parameters (`LPParameters`), the compiled problem (`CoordinatorProblem`)
+and its build (`build_problem`, with the strategies' `restricted_columns`).  The
+settings are in `settings`, the stages in `stages`, the terminal cost-to-go and
+clearance bounds in `terminal`.
 """
 
 from __future__ import annotations
@@ -33,117 +38,18 @@ import numpy as np
 import scipy.sparse as sp
 
 from mfd_coordinator.lp.index_map import IndexMap, build_index_map
+from mfd_coordinator.lp.settings import ProblemSettings
+from mfd_coordinator.lp.stages import _release_matrix, _shift_matrix, stage_starts, stage_sums
+from mfd_coordinator.lp.terminal import (
+    _still_charging,
+    charger_pools,
+    charging_tail,
+    clearance_cuts,
+    shortest_charge,
+    terminal_costs,
+)
 from mfd_model.command import sp_route_shares
-from mfd_model.laws import free_flow_steps
 from mfd_model.network import Network
-
-CLEARANCE = ("regions", "buffers", "chargers")  # ProblemSettings.terminal_clearance
-STRATEGIES = ("proposed", "wdm", "nc", "sp")
-# The rolling horizon every entry point defaults to (mfd-experiment, the
-# coordinator node, mfd-suite, make run), measured in the README (Performance).
-DEFAULT_HORIZON = 20
-
-
-def stage_lengths(horizon: int, fine_steps: int | None, coarse_step: int) -> tuple[int, ...]:
-    """`fine_steps` stages of one step, then stages of `coarse_step` steps up to `horizon`.
-
-    The last stage is shortened to end at the horizon. ``fine_steps=None`` (or
-    >= horizon): every stage one step, the uniform grid.
-    """
-    if fine_steps is None or fine_steps >= horizon or coarse_step == 1:
-        return (1,) * horizon
-    rest = horizon - fine_steps
-    tail = (rest % coarse_step,) if rest % coarse_step else ()
-    return (1,) * fine_steps + (coarse_step,) * (rest // coarse_step) + tail
-
-
-@dataclass(frozen=True)
-class ProblemSettings:
-    horizon: int = DEFAULT_HORIZON  # steps the prediction covers
-    strategy: str = "proposed"
-    # stages: the first `fine_steps` one step long (None: all of them), the rest
-    # `coarse_step` steps long (`stage_lengths`)
-    fine_steps: int | None = None
-    coarse_step: int = 1
-    # "penalty": rolling horizon, unfulfilled charging at the horizon's end costs
-    # `unfulfilled_weight` vehicle-steps each; "hard": S^d(T) - S^c(T) = 0 (open loop).
-    fulfilment: str = "penalty"
-    unfulfilled_weight: float | None = None  # default: see `weight`
-    # wdm: a buffered vehicle costs this many times a vehicle in the network
-    wdm_buffer_weight: float = 1000.0
-    # A transfer costs this many vehicle-steps: breaks the many exact ties between
-    # equally fast routes (degenerate LPs stall the simplex method) and rules out
-    # pointless back-and-forth moves. Small against the one vehicle-step that a
-    # step in the network costs.
-    transfer_cost: float = 1e-3
-    # An EV due to leave its charger whose region has no room stays connected one
-    # more step (the plant's rule, docs/model.md §6 / plant step 5a). In the LP
-    # such a held release costs this many vehicle-steps per step: a last resort
-    # that keeps the problem feasible from any measured state (a region near jam
-    # density with known releases due would otherwise make it infeasible).
-    held_release_weight: float = 1e6
-    # Terminal cost-to-go (docs/model.md §4): every vehicle left at the horizon's
-    # end costs a lower bound of its remaining time (charge still to do, free-flow
-    # travel to its destination), so postponing anything past the horizon is
-    # strictly worse than doing it now. Off only to measure what it does.
-    terminal_cost: bool = True
-    # On top of the terminal cost, what the vehicles left at the horizon's end lose
-    # to capacity (lower bounds; `build_problem`), any of:
-    # "regions": a region sends at most q_c L T_s a step, so the m-th of its N
-    #   vehicles leaves no earlier than m / capacity steps on (`clearance_cuts`);
-    # "buffers": the same for an origin's buffer at its entry capacity b_max T_s;
-    # "chargers": a charger taken after the horizon is held for the shortest
-    #   charge, so EVs still waiting beyond the chargers free then wait on.
-    # Default "chargers" alone, by measurement (README, "Horizon and quality"): it
-    # lets H = 20 see that short charges first free chargers sooner (nc heavy 22.2
-    # -> 18.5 min per vehicle, 18.2 at H = 40); "regions" and "buffers" made sp
-    # and light nc worse.
-    terminal_clearance: tuple[str, ...] = ("chargers",)
-
-    def __post_init__(self):
-        if self.strategy not in STRATEGIES:
-            raise ValueError(f"strategy: unknown strategy {self.strategy!r} (one of {', '.join(STRATEGIES)})")
-        if not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
-            raise ValueError(f"horizon: must be a positive whole number of steps, got {self.horizon!r}")
-        if self.fulfilment not in ("penalty", "hard"):
-            raise ValueError(f"fulfilment: 'penalty' or 'hard', got {self.fulfilment!r}")
-        if self.fine_steps is not None and (not isinstance(self.fine_steps, (int, np.integer)) or self.fine_steps < 1):
-            raise ValueError(f"fine_steps: must be a positive whole number of steps or None, got {self.fine_steps!r}")
-        if not isinstance(self.coarse_step, (int, np.integer)) or self.coarse_step < 1:
-            raise ValueError(f"coarse_step: must be a positive whole number of steps, got {self.coarse_step!r}")
-        if isinstance(self.terminal_clearance, str) or not set(self.terminal_clearance) <= set(CLEARANCE):
-            raise ValueError(
-                f"terminal_clearance: a selection of {', '.join(CLEARANCE)}, got {self.terminal_clearance!r}")
-        object.__setattr__(self, "terminal_clearance", tuple(c for c in CLEARANCE if c in self.terminal_clearance))
-
-    @property
-    def stages(self) -> tuple[int, ...]:
-        """Length in steps of each stage of the LP (they sum to `horizon`)."""
-        return stage_lengths(self.horizon, self.fine_steps, self.coarse_step)
-
-    @property
-    def plan_steps(self) -> int:
-        """The leading one-step stages: the steps a plan has commands for."""
-        st = self.stages
-        return next((i for i, d in enumerate(st) if d != 1), len(st))
-
-    def weight(self, net: Network) -> float:
-        """Cost of an EV unfulfilled at the horizon's end, on top of the terminal cost.
-
-        With the terminal cost-to-go (the default) an unconnected EV already
-        costs its whole charge and its travel, so connecting it inside the
-        horizon always pays; a further price per EV would reward the *number*
-        of connections inside the horizon, that is short charges over long
-        ones, and a long-charge EV then waits next to a free charger (measured:
-        up to 42 steps with a weight of 1, 23 with 5; README, "The model as
-        implemented"). So the default is 0. Without the terminal cost: the
-        horizon plus the longest charge, more than any connection can cost.
-        """
-        if self.unfulfilled_weight is not None:
-            return float(self.unfulfilled_weight)
-        if self.terminal_cost:
-            return 0.0
-        return float(self.horizon + net.charging_steps.max())
 
 
 @dataclass
@@ -193,128 +99,6 @@ class CoordinatorProblem:
         """(M,) a sending bound that never binds: the region's vehicles at jam density."""
         net, lay = self.net, self.layout
         return np.repeat(net.rho_j * net.length_km, lay.D * lay.G)
-
-
-def stage_starts(stages) -> np.ndarray:
-    """(K,) the step at which each stage starts."""
-    return np.concatenate([[0], np.cumsum(stages)[:-1]]).astype(int)
-
-
-def stage_sums(stages) -> sp.csr_matrix:
-    """(K, H) sums per-step rows into per-stage rows."""
-    H, K = int(sum(stages)), len(stages)
-    return sp.csr_matrix((np.ones(H), (np.repeat(np.arange(K), stages), np.arange(H))), shape=(K, H))
-
-
-def _release_matrix(stages, taus: np.ndarray) -> sp.csr_matrix:
-    """(K*V, K*V): row (k, v) sums the connections (k', v) that are released in stage k.
-
-    A connection in stage k' is released tau_v steps after the stage's start, in
-    the stage holding that step (none if it is past the horizon). On one-step
-    stages: row (k, v) picks (k - tau_v, v).
-    """
-    K, V = len(stages), len(taus)
-    start = stage_starts(stages)
-    stage_of_step = np.repeat(np.arange(K), stages)
-    due_step = start[:, None] + taus[None, :]  # (K, V)
-    ok = due_step < len(stage_of_step)
-    src = np.arange(K)[:, None] * V + np.arange(V)[None, :]
-    dst = np.where(ok, stage_of_step[np.minimum(due_step, len(stage_of_step) - 1)], 0) * V + np.arange(V)[None, :]
-    return sp.csr_matrix((np.ones(int(ok.sum())), (dst[ok], src[ok])), shape=(K * V, K * V))
-
-
-def _shift_matrix(H: int, taus: np.ndarray) -> sp.csr_matrix:
-    """(H*V, H*V): row (k, v) picks (k - tau_v, v) in a row-major flattened (H, V) array."""
-    V = len(taus)
-    k = np.arange(H)[:, None]
-    v = np.arange(V)[None, :]
-    src_k = k - taus[None, :]
-    ok = src_k >= 0
-    rows = (k * V + v)[ok]
-    cols = (src_k * V + v)[ok]
-    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(H * V, H * V))
-
-
-def charging_tail(H: int, taus: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
-    """(K, V) steps an EV connected in stage k (at step `start[k]`) spends on its charger after step H.
-
-    Within the horizon, a step in a queue and a step on a charger cost the same,
-    so without this term the LP is indifferent to *when* it connects an EV whose
-    charge outlasts the horizon, and a rolling horizon keeps postponing it (EVs
-    left queued forever). Counting the known charging time past step H makes
-    connecting earlier strictly better, as it is in the infinite-horizon cost.
-    """
-    k = np.arange(H)[:, None] if start is None else np.asarray(start).reshape(-1, 1)
-    return np.maximum(0, k + taus[None, :] - H).astype(float)
-
-
-def terminal_costs(net: Network, lay: IndexMap) -> dict[str, np.ndarray]:
-    """Lower bounds of the states a vehicle left at the horizon's end is still counted in.
-
-    A vehicle counted after step H-1 that needs T steps to leave the network
-    (`free_flow_steps`: the free-flow crossing of every region to its
-    destination, the destination's own included) exits during step H-1+T, so
-    it is counted T - 1 more times. An EV with demand (in the network, a queue
-    or a buffer) first charges for tau_l steps, then travels: tau_l + T.  A
-    buffered vehicle enters during step H: T (+ tau_l).  ``released_late``: an
-    EV connected inside the horizon but released at step H or later is counted
-    from its release on, T times (its remaining charge is `charging_tail`).
-    """
-    T = free_flow_steps(net)
-    T = np.where(np.isfinite(T), T, 1.0)  # unreachable pairs carry no vehicles
-    tau = net.charging_steps.astype(float)
-    G = lay.G
-    layer = np.where(np.arange(G)[None, None, :] == 0, T[:, :, None] - 1.0, T[:, :, None] + tau[None, None, :])
-    buffer = T[net.origins][:, :, None] + tau[None, None, :]
-    rr, dd, _ = np.unravel_index(lay.ev_layers, (lay.R, lay.D, lay.G))
-    layer = layer.reshape(-1)
-    return {"n": layer, "buffer": buffer.reshape(-1), "queue": layer[lay.ev_layers], "released_late": T[rr, dd]}
-
-
-def clearance_cuts(capacity: np.ndarray, free: np.ndarray, top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tangents (slopes, intercepts), each (K, P), from below of f(N) = (N - free)_+^2 / (2 capacity).
-
-    f is the least extra time N vehicles queued at a server of `capacity`
-    vehicles per step spend beyond `free` of them served at once: the m-th
-    leaves no earlier than m / capacity steps on, and sum_m (m / capacity) >=
-    the integral.  A tangent of a convex function lies below it, so the
-    largest of them is still a lower bound; tangents at free + capacity * 2^k
-    up to `top` (the most vehicles there can be) keep K small.
-    """
-    capacity = np.asarray(capacity, dtype=float)
-    span = np.maximum(np.asarray(top, dtype=float) - free, capacity)
-    K = int(np.ceil(np.log2(np.max(span / capacity)))) + 1
-    x = capacity[None, :] * 2.0 ** np.arange(K)[:, None]  # (K, P) tangent points past `free`
-    slopes = x / capacity
-    intercepts = -slopes * free - x**2 / (2 * capacity)  # f(x) + f'(x) (N - free - x), in N
-    return slopes, intercepts
-
-
-def shortest_charge(net: Network) -> int:
-    """Steps of the shortest charge of any EV group (0 without EV groups): how long a charger stays taken."""
-    return int(net.charging_steps[1:].min()) if net.n_groups > 1 else 0
-
-
-def charger_pools(net: Network, strategy: str) -> np.ndarray:
-    """(P, R) 0/1: the regions whose chargers an EV waiting in them may use.
-
-    Under nc an EV charges at its origin's station and cannot leave before it
-    has, so each origin is a pool of its own; otherwise an EV may charge in
-    any region, so all chargers are one pool.
-    """
-    R = net.n_regions
-    if strategy == "nc":
-        return np.eye(R)[net.origins]
-    return np.ones((1, R))
-
-
-def _still_charging(stages, taus: np.ndarray, horizon: int, S: int, ev_region: np.ndarray, R: int) -> sp.csr_matrix:
-    """(S * R, K * V): EVs connected in stage k (at its start, the earliest) still on a charger after step H + s."""
-    start = stage_starts(stages)
-    K, V = len(start), len(taus)
-    tail = start[:, None] + taus[None, :] - horizon  # (K, V) steps on the charger from step H on
-    s, k, v = np.nonzero(tail[None, :, :] > np.arange(S)[:, None, None])
-    return sp.csr_matrix((np.ones(len(s)), (s * R + ev_region[v], k * V + v)), shape=(S * R, K * V))
 
 
 def restricted_columns(net: Network, lay: IndexMap, strategy: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """Solver routes for the compiled LP, all selectable by name.
 
 cvxpy compiles the DPP problem once; each solve re-applies the parameter
-values (about a millisecond) to get the conic data ``A x + s = b`` with
+values (cheap: docs/performance.md, Where the time goes) to get the conic data ``A x + s = b`` with
 ``s`` in {0}^z x R_+^l.  Routes:
 
 * ``highs`` (default): the data are handed to HiGHS directly; singleton rows
@@ -95,12 +95,9 @@ class SolverSettings:
 
 
 # The warm start's default budget grows with the LP: a cold interior point costs
-# more, relative to one simplex iteration, the larger the LP. Measured: on the
-# 16-region case at H = 20 (27,920 variables, heavy) about 1 ms per warm
-# iteration against 5-6 s for a cold interior point, so about 5000; on 144
-# regions at H = 20 (517,600 variables) the interior point did not finish in
-# 60 s, while a budget of 50,000 let every warm start finish (README,
-# Performance). So 0.175 iterations per variable, at least 5000.
+# more, relative to one simplex iteration, the larger the LP. Per variable, with
+# a floor for small LPs, as measured on 16 and 144 regions (docs/performance.md,
+# Solver budgets).
 WARM_ITERATIONS_MIN = 5000
 WARM_ITERATIONS_PER_VARIABLE = 0.175
 
@@ -115,12 +112,9 @@ def warm_budget(settings: SolverSettings, variables: int) -> int:
 # A cold dual simplex (no basis: the first solve, or after a failed warm start)
 # is fast from a nearly empty network and slow from a loaded one, so it too
 # has a budget, after which the interior point (with crossover, whose basis
-# seeds the warm starts) finishes the solve. Measured (heavy, H = 20): from the
-# empty network 12,567 iterations on 16 regions (27,920 variables, 0.53 s) and
-# 212,762 on 144 (517,600 variables, 49 s), about 0.45 per variable; from the
-# loaded network at step 30 on 16 regions 77,704 (2.8 per variable, 67 s)
-# against 7-8 s for the interior point. One iteration per variable lets every
-# start from an empty network run through and stops the loaded ones early.
+# seeds the warm starts) finishes the solve. One iteration per variable lets every
+# start from an empty network run through and stops the loaded ones early
+# (docs/performance.md, Solver budgets).
 COLD_ITERATIONS_PER_VARIABLE = 1.0
 
 
@@ -295,7 +289,7 @@ class LPSolver:
             h.changeRowsBounds(len(self._keep), np.arange(len(self._keep), dtype=np.int32), rl, ru)
         if not warm or (not self._solved_once and self.settings.first_solve == "ipm"):
             # "ipx", not "ipm": with the optional highspy-extras installed, "ipm"
-            # means HiPO, which measured 4x slower on this LP
+            # means HiPO, slower on this LP (docs/performance.md, What mattered)
             h.setOptionValue("solver", IPM)
             # "choose": no crossover when the interior point is accurate (the fast
             # case); crossover when IPX stops imprecise (seen on tiny, degenerate LPs)

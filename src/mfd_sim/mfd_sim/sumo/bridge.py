@@ -4,7 +4,7 @@ It has the plant's shape (`net`, `scenario`, `state`, `step(command) -> StepReco
 `mfd_model.runner.run` and the coordinator drive it unchanged.  No ROS.
 
 Every vehicle that requested entry is in exactly one place, kept in the bridge's own book
-and checked against SUMO every step:
+(`fleet`) and checked against SUMO every step:
 
 * **buffer** (`PlantState.buffer`): requested, not admitted yet, or admitted and waiting
   for SUMO to find room to insert it (its insertion backlog);
@@ -21,70 +21,48 @@ The command, step by step (`PlantCommand`'s shares):
 * admission: of the vehicles waiting at an origin for (d, l), `admission` x waiting are
   handed to SUMO this step (fractions carried to the next step); the rest stay in the
   buffer, which is insertion held at the origin;
-* route guidance, charging and exit: when a vehicle enters a region (or departs, or leaves
-  a charger) it draws where it leaves the region for, with probabilities in proportion to
-  the command's shares of its layer: a neighbour j (then it is routed, fastest path, to
-  the boundary street into j that is quickest for its trip), the station of this region
-  (EVs with demand), or its destination street (group 0 in its destination region);
-* charging stations: an EV sent to a station gets a charger held for it if one is free
-  (and it draws "connect" by the `connect` share), else a place in the queue if there is
-  one; else it is turned back and draws again among the neighbours.  Queued EVs take the
-  chargers that free up, as many per step as the `queue_release` shares allow;
-* perimeter metering: where a command holds part of a region's sending flow (a layer's
-  shares sum to less than 1), every boundary street out of that region has a gate at its
-  end that lets through, per step, the command's route shares of the sending flow at the
-  measured state (`sending_flow` of the network file's MFD); a vehicle arriving at a
-  closed gate stops there (a red light) and keeps counting in its region; at the next
-  step the gates let the held vehicles through, front first, as far as the new budget
-  goes.  The draw of where a vehicle goes uses the shares renormalised.
+* route guidance, charging and exit (`guidance`): when a vehicle enters a region (or
+  departs, or leaves a charger) it draws where it leaves the region for, with
+  probabilities in proportion to the command's shares of its layer: a neighbour j (then
+  it is routed, fastest path, to the boundary street into j that is quickest for its
+  trip), the station of this region (EVs with demand), or its destination street (group 0
+  in its destination region);
+* charging stations (`stations`): an EV sent to a station gets a charger held for it if
+  one is free (and it draws "connect" by the `connect` share), else a place in the queue
+  if there is one; else it is turned back and draws again among the neighbours.  Queued
+  EVs take the chargers that free up, as many per step as the `queue_release` shares
+  allow;
+* perimeter metering (`metering`): where a command holds part of a region's sending flow
+  (a layer's shares sum to less than 1), every boundary street out of that region has a
+  gate at its end that lets through, per step, the command's route shares of the sending
+  flow at the measured state (`sending_flow` of the network file's MFD); a vehicle
+  arriving at a closed gate stops there (a red light) and keeps counting in its region;
+  at the next step the gates let the held vehicles through, front first, as far as the
+  new budget goes.  The draw of where a vehicle goes uses the shares renormalised.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from mfd_model.command import PlantCommand, clamped_command, default_command, outflow_share_sum, validate_command
-from mfd_model.laws import sending_flow
+from mfd_model.command import PlantCommand, clamped_command, default_command, validate_command
 from mfd_model.state import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
+from mfd_sim.sumo.fleet import CHARGING, EXITED, NETWORK, PENDING, QUEUE, _Veh
+from mfd_sim.sumo.guidance import RouteGuidance
+from mfd_sim.sumo.metering import PerimeterMetering
 from mfd_sim.sumo.scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
+from mfd_sim.sumo.stations import ChargingStations
 
-BUFFER, PENDING, NETWORK, QUEUE, CHARGING, EXITED = "buffer", "pending", "network", "queue", "charging", "exited"
-QUEUE_PARK_S = 1e7  # a queued EV stays parked until the bridge releases it
 _ROAD = 0x50  # traci.constants.VAR_ROAD_ID
 _DISTANCE = 0x84  # traci.constants.VAR_DISTANCE (odometer, m)
 
 _open = [False]  # libsumo runs one simulation per process
 
 
-@dataclass
-class _Veh:
-    trip: Trip
-    group: int
-    status: str = BUFFER
-    region: int = -1
-    edge: str = ""
-    decide: bool = False  # entered a region (or departed, or left a charger): choose where to go
-    wait_edge: str = ""  # decision deferred until it leaves this street
-    target: str = ""  # "exit", "edge", "charge", "queue"
-    station: int = -1
-    goal: int = -1  # the region a vehicle routed to a neighbour is sent to
-    release_s: float = 0.0
-    queued_s: float = 0.0
-    regions: list = field(default_factory=list)  # regions passed, in order (for tests and figures)
-    charged_at: int = -1  # region of the station it charged at
-    charge_start_s: float = -1.0
-    charge_end_s: float = -1.0
-    admitted_s: float = -1.0
-    odo: float = 0.0  # odometer (m) when it entered its region
-    last_odo: float = 0.0
-    exited_s: float = -1.0
-
-
-class SumoPlant:
+class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
     """A SUMO run of `scn` (libsumo, in this process; one at a time).  Close it, or use `with`."""
 
     def __init__(self, scn: SumoScenario, *, seed: int | None = None, teleport_s: float = 300.0,
@@ -324,60 +302,6 @@ class SumoPlant:
             if e is not None and self._cross[e] >= self._budget[e] and vid not in self._gate_of:
                 self._close_gate(vid, road, e)
 
-    # -- perimeter metering: a gate at the end of each boundary street ------------
-
-    def _budgets(self, cmd: PlantCommand) -> np.ndarray:
-        """(E,) vehicles that may cross each directed region edge this step; inf where nothing is metered.
-
-        A command meters a layer by sending less than its whole sending flow (shares summing
-        to less than 1). Over a boundary of a metered region it lets through what the plant
-        would: the shares of the sending flow `S_rdl` at the measured state, the model's
-        MFD being the network file's (calibrated) one.
-        """
-        net = self.net
-        S = sending_flow(net, self.state.n)
-        held = (outflow_share_sum(net, cmd) < 1.0 - 1e-6) & (S > 0)
-        metered = held.any(axis=(1, 2))
-        want = (cmd.route * S[net.edges[:, 0]]).sum(axis=(1, 2)) + self._gate_carry
-        budget = np.floor(want + 1e-9)
-        self._gate_carry = np.where(metered[net.edges[:, 0]], np.clip(want - budget, 0.0, 1.0), 0.0)
-        return np.where(metered[net.edges[:, 0]], budget, np.inf)
-
-    def _open_gates(self) -> None:
-        """At a step's start: let through, front first, as many gated vehicles as each edge's new budget."""
-        for e, queue in enumerate(self._gated):
-            n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
-            for _ in range(n):
-                vid = queue.popleft()
-                del self._gate_of[vid]
-                if self.vehicles[vid].status != NETWORK:
-                    continue
-                try:
-                    if self.ts.vehicle.isStopped(vid):
-                        self.ts.vehicle.resume(vid)
-                    else:  # still on its way to the gate
-                        self.ts.vehicle.replaceStop(vid, 0, "")
-                except self.ts.TraCIException:
-                    self.counts["gate_errors"] += 1
-
-    def _close_gate(self, vid: str, road: str, e: int) -> None:
-        lane = self.ts.vehicle.getLaneIndex(vid)
-        try:
-            self.ts.vehicle.setStop(vid, road, pos=self.scn.edge_length[road] - 1.0, laneIndex=lane,
-                                    duration=QUEUE_PARK_S)
-        except self.ts.TraCIException:  # too close to stop: it crosses, over the budget
-            return
-        self._gate_of[vid] = e
-        self._gated[e].append(vid)
-
-    def _after_teleport(self, vid: str, v: _Veh) -> None:
-        """A teleport (SUMO's way out of a jam) skips the stops it jumps over: free what was held."""
-        if v.target in ("charge", "queue") and not self.ts.vehicle.getStops(vid):
-            held = self._chargers_held if v.target == "charge" else self._queue_held
-            held[v.station] -= 1
-            v.target, v.station, v.decide, v.wait_edge = "", -1, True, ""
-            self.counts["stops_skipped_by_teleport"] += 1
-
     def _left(self, vid: str, v: _Veh, arrived: bool = False) -> None:
         """`v` leaves its region (over a boundary, into a station, at its destination): count it and its distance."""
         # an arrived vehicle is gone from SUMO: its odometer as of the second before
@@ -386,140 +310,6 @@ class SumoPlant:
         self.region_km[v.region] += (odo - v.odo) / 1000.0
         self.region_visits[v.region] += 1
         v.odo = odo
-
-    def _parked(self, v: _Veh) -> None:
-        r = v.station
-        if v.status == NETWORK and not v.queued_s:  # from the queue it moves along the station's street
-            self._left(v.trip.vid, v)
-        if v.target == "charge":
-            self._chargers_held[r] -= 1
-            self._on_chargers[r].add(v.trip.vid)
-            v.status, v.charged_at, v.charge_start_s = CHARGING, r, self.sim_time_s
-            v.release_s = self.sim_time_s + self.net.charging_steps[v.group] * self._ts
-            self._tally["connected"] += 1
-            self.state.connected += 1
-        elif v.target == "queue":
-            self._queue_held[r] -= 1
-            self._queued[r].append(v.trip.vid)
-            v.status, v.queued_s = QUEUE, self.sim_time_s
-
-    def _release_queues(self) -> None:
-        for r, q in enumerate(self._queued):
-            while q and self._free_chargers(r) > 0 and self._release_budget[r] >= 1.0 - 1e-9:
-                vid = q.popleft()
-                v = self.vehicles[vid]
-                self._release_budget[r] -= 1.0
-                self.ts.vehicle.setParkingAreaStop(vid, self.scn.charger_id(r),
-                                                   duration=self.net.charging_steps[v.group] * self._ts)
-                self.ts.vehicle.resume(vid)
-                v.status, v.target = NETWORK, "charge"
-                self._chargers_held[r] += 1
-
-    def _free_chargers(self, r: int) -> int:
-        return int(round(self.net.chargers[r])) - len(self._on_chargers[r]) - int(self._chargers_held[r])
-
-    # -- where a vehicle goes when it enters a region -------------------------
-
-    def _decide(self, vid: str, v: _Veh) -> None:
-        net, cmd, r, d, g = self.net, self._cmd, v.region, v.trip.dest, v.group
-        edges = self._edges_from[r]
-        w_edge = cmd.route[edges, d, g]
-        w_charge = cmd.charge[r, d, g] if g else 0.0
-        w_exit = cmd.exit[d] if (g == 0 and r == net.destinations[d]) else 0.0
-        if w_edge.sum() + w_charge + w_exit <= 1e-12:  # a fully metered layer: its default shares
-            dflt = self._default
-            w_edge = dflt.route[edges, d, g]
-            w_charge = dflt.charge[r, d, g] if g else 0.0
-            w_exit = dflt.exit[d] if (g == 0 and r == net.destinations[d]) else 0.0
-        weights = np.concatenate([w_edge, [w_charge, w_exit]])
-        choice = self._draw(weights)
-        ok = False
-        if choice == len(edges):
-            ok = self._to_station(vid, v)
-            if not ok:
-                self._tally["turned_back"] += 1
-                weights[len(edges)] = 0.0
-                if weights.sum() <= 1e-12:  # nowhere planned: any neighbour, then try again there
-                    weights[: len(edges)] = 1.0
-                choice = self._draw(weights)
-        if not ok:
-            if choice == len(edges) + 1:
-                ok = self._route(vid, v, [v.trip.to_edge], "exit")
-            else:
-                j = int(net.edges[edges[choice], 1])
-                ok = self._route(vid, v, self.scn.boundary_edges[(r, j)], "edge")
-                v.goal = j
-        if ok:
-            v.decide, v.wait_edge = False, ""
-        else:  # it cannot turn onto the chosen street from here: try on its next street
-            v.wait_edge, v.target = v.edge, ""
-            self.counts["deferred"] += 1
-
-    def _draw(self, weights: np.ndarray) -> int:
-        p = np.maximum(weights, 0.0)
-        return int(self._rng.choice(len(p), p=p / p.sum()))
-
-    def _route(self, vid: str, v: _Veh, via: list[str], target: str) -> bool:
-        """Route `vid` from its street over the quickest of `via`, then on to its destination street."""
-        find = self._path
-        best = None
-        for b in via:
-            first = find(v.edge, b)
-            if not first.edges:
-                continue
-            rest = find(b, v.trip.to_edge) if b != v.trip.to_edge else first
-            if b != v.trip.to_edge and not rest.edges:
-                continue
-            cost = first.travelTime + (rest.travelTime if b != v.trip.to_edge else 0.0)
-            if best is None or cost < best[0]:
-                edges = list(first.edges) + (list(rest.edges[1:]) if b != v.trip.to_edge else [])
-                best = (cost, edges)
-        if best is None:
-            self.counts["route_errors"] += 1
-            return False
-        try:
-            self.ts.vehicle.setRoute(vid, best[1])
-        except self.ts.TraCIException:
-            self.counts["route_errors"] += 1
-            return False
-        v.target, v.station = target, -1
-        return True
-
-    def _path(self, a: str, b: str):
-        """SUMO's fastest street path from `a` to `b`, remembered.
-
-        Without SUMO's rerouting device its router weighs streets by their free-flow
-        travel time, so a path never changes during a run: one search per pair of streets.
-        """
-        key = (a, b)
-        got = self._paths.get(key)
-        if got is None:
-            got = self._paths[key] = self.ts.simulation.findRoute(a, b)
-        return got
-
-    def _to_station(self, vid: str, v: _Veh) -> bool:
-        """Send an EV to its region's station: a charger held for it, else a queue place; False if neither."""
-        r, d, g = v.region, v.trip.dest, v.group
-        station_edge = self.scn.station_edge[r]
-        if self._free_chargers(r) > 0 and self._rng.random() < self._cmd.connect[r, d, g]:
-            target, place, duration = "charge", self.scn.charger_id(r), self.net.charging_steps[g] * self._ts
-        elif len(self._queued[r]) + self._queue_held[r] < int(round(self.net.queue[r])):
-            target, place, duration = "queue", self.scn.queue_id(r), QUEUE_PARK_S
-        else:
-            return False
-        if not self._route(vid, v, [station_edge], target):
-            return False
-        try:
-            self.ts.vehicle.setParkingAreaStop(vid, place, duration=duration)
-        except self.ts.TraCIException:  # too close to stop: it is turned back
-            v.target = ""
-            return False
-        v.target, v.station = target, r
-        if target == "charge":
-            self._chargers_held[r] += 1
-        else:
-            self._queue_held[r] += 1
-        return True
 
     # -- the measured state ---------------------------------------------------
 
