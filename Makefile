@@ -3,10 +3,12 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 OUT    ?= results
-# The main job's rolling horizon: H steps, re-solved every M steps (see README, Performance).
-H      ?= 20   # = mfd_coordinator.lp.problem.DEFAULT_HORIZON, the default of every entry point
-M      ?= 1
+# The main job's rolling horizon: H steps, re-solved every M steps (docs/performance.md, Horizon and quality).
+# Empty: CoordinatorConfig's defaults (H = 20, M = 1), written once, in the code.
+H      ?=
+M      ?=
 JOBS   ?= 2
+COORD  := $(if $(H),--horizon $(H)) $(if $(M),--control-period $(M))
 
 .PHONY: setup run experiment suite sumo test test-fast lint bench clean
 
@@ -24,18 +26,18 @@ run: setup experiment suite
 
 # the case study: 3 scenarios x 4 strategies in closed loop, table + figures in $(OUT)/
 experiment: setup
-	$(BIN)/mfd-experiment --horizon $(H) --control-period $(M) --jobs $(JOBS) --out $(OUT)
+	$(BIN)/mfd-experiment $(COORD) --jobs $(JOBS) --out $(OUT)
 
 # the ROS 2 suite over DDS (simulator, coordinator, recorder processes), heavy demand, bag in $(OUT)/suite/
 suite: setup
 	rm -rf $(OUT)/suite
-	$(BIN)/mfd-suite --params-file config/suite.params.yaml --horizon $(H) --steps 60 --out $(OUT)/suite
+	$(BIN)/mfd-suite --params-file config/suite.params.yaml $(if $(H),--horizon $(H)) --steps 60 --out $(OUT)/suite
 
 # the default case in SUMO under the coordinator: MFD fitted from SUMO past capacity first (1-4 x heavy,
 # about 1 h 40 min), then heavy demand (docs/sumo.md)
 sumo: setup
 	$(BIN)/mfd-sumo --calibrate 1,2,3,4 --calibration-steps 180 --scenarios heavy --strategies proposed,wdm,none \
-		--horizon $(H) --control-period $(M) --jobs $(JOBS) --out $(OUT)/sumo
+		$(COORD) --jobs $(JOBS) --out $(OUT)/sumo
 
 bench: setup
 	$(BIN)/mfd-bench --out bench-results

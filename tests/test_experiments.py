@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
-from mfd_experiments import cli, figures, outputs, runs
+from mfd_coordinator.config import CoordinatorConfig, from_args
+from mfd_experiments import cli, figures, outputs, run
 from mfd_model.network import grid_network_dict, load_network, network_from_dict
 
 pytestmark = [pytest.mark.slow, pytest.mark.process]  # whole case studies, in worker processes
@@ -176,7 +177,11 @@ def test_run_info_records_config_git_versions_command_and_seed(parallel_run, con
     assert info["seed"] == 7 and info["options"]["seed"] == 7
     assert "--seed 7" in info["command"] and info["command"].startswith("mfd-experiment")
     assert info["options"]["jobs"] == 2
-    assert info["options"]["control_period"] == 1
+    # every coordinator setting in force, per strategy, as CoordinatorConfig reads it back
+    for st in STRATEGIES:
+        recorded = CoordinatorConfig.from_dict(info["options"]["coordinator"][st])
+        assert recorded == CoordinatorConfig().replace(strategy=st, horizon=8)
+        assert recorded.solver.time_limit_s == 30.0  # the limit in force, not a null
     assert (parallel_run / "config.yaml").read_text() == config.read_text()
     assert info["config"]["sha256"] == outputs.sha256_text(config.read_text())
     assert "revision" in info["git"]  # None outside a git checkout
@@ -270,7 +275,8 @@ def test_a_zero_warm_budget_sends_every_warm_start_to_the_interior_point(config,
     # a warm start that needs more than one iteration gives way; one that needs none does not
     assert set(methods[1:]) <= {"interior point after warm stall", "warm simplex"}
     assert "interior point after warm stall" in methods[1:]
-    assert json.loads((out / "run_info.json").read_text())["options"]["warm_iteration_limit"] == 1
+    assert json.loads((out / "run_info.json").read_text())["options"]["coordinator"]["proposed"][
+        "solver"]["warm_iteration_limit"] == 1
 
 
 def test_open_loop_mode(config, tmp_path):
@@ -286,8 +292,8 @@ def test_open_loop_mode(config, tmp_path):
     assert row["solver_failures"] == 0 and row["all_exited"] is True
     # one solve with no real time to meet: the interior point, no crossover, a long limit
     assert row["solver"] == "highs-ipm"
-    options = json.loads((out / "run_info.json").read_text())["options"]
-    assert (options["crossover"], options["time_limit_s"]) == ("off", 4 * 3600.0)
+    solver = json.loads((out / "run_info.json").read_text())["options"]["coordinator"]["proposed"]["solver"]
+    assert (solver["crossover"], solver["time_limit_s"]) == ("off", 4 * 3600.0)
     t = outputs.load_trajectory(out / "runs" / "light__proposed.npz")
     assert t["solved"].sum() == 1 and t["solved"][0]
     assert cli.compare_rows([row], cli.recompute_rows(out)) == []
@@ -308,18 +314,19 @@ def test_lp_model_modes_and_measured_execution(config, tmp_path):
         assert rows[name]["all_exited"] is True and rows[name]["conservation_max_rel_error"] <= 1e-9
     assert rows["lp"]["mode"] == "mpc-lp"
     assert rows["lp"]["tracking_error_max_veh"] <= 1e-9  # on its own model a plan is followed exactly
-    assert json.loads((tmp_path / "measured" / "run_info.json").read_text())["options"]["execution"] == "measured"
+    assert json.loads((tmp_path / "measured" / "run_info.json").read_text())["options"]["coordinator"]["proposed"][
+        "execution"] == "measured"
 
 
 def test_a_failed_run_is_reported_and_the_rest_still_written(config, tmp_path, monkeypatch, capsys):
-    real = runs.run_closed_loop
+    real = run.run_closed_loop
 
-    def flaky(net, scenario, problem, *a, **k):
-        if problem.strategy == "sp" and scenario.name == "heavy":
+    def flaky(net, scenario, *a, coordinator, **k):
+        if coordinator.settings.strategy == "sp" and scenario.name == "heavy":
             raise RuntimeError("boom")
-        return real(net, scenario, problem, *a, **k)
+        return real(net, scenario, *a, coordinator=coordinator, **k)
 
-    monkeypatch.setattr(runs, "run_closed_loop", flaky)
+    monkeypatch.setattr(run, "run_closed_loop", flaky)
     out = tmp_path / "fail"
     assert cli.main(argv(config, out, "--jobs", "1", "--no-progress")) == 1
     rows = outputs.read_metrics_csv(out / "metrics.csv")
@@ -375,9 +382,10 @@ def test_terminal_clearance_reaches_the_lp(config, tmp_path):
     assert cli.main(["--config", str(config), "--scenarios", "light", "--strategies", "nc", "--horizon", "6",
                      "--terminal-clearance", "chargers,regions", "--max-steps", "3", "--out", str(out),
                      "--no-progress", "--no-figures"]) == 0
-    assert json.loads((out / "run_info.json").read_text())["options"]["terminal_clearance"] == ["regions", "chargers"]
+    assert json.loads((out / "run_info.json").read_text())["options"]["coordinator"]["nc"][
+        "problem"]["terminal_clearance"] == ["regions", "chargers"]
     spec = json.loads(str(outputs.load_trajectory(out / "runs" / "light__nc.npz")["spec"]))
-    assert spec["terminal_clearance"] == ["regions", "chargers"]
+    assert spec["config"]["problem"]["terminal_clearance"] == ["regions", "chargers"]
     parse = lambda *a: cli.build_parser().parse_args(["--out", str(out), *a])  # noqa: E731
-    assert parse("--terminal-clearance", "none").terminal_clearance == ()
-    assert parse().terminal_clearance == ("chargers",)
+    assert from_args(parse("--terminal-clearance", "none")).problem.terminal_clearance == ()
+    assert from_args(parse()).problem.terminal_clearance == ("chargers",)  # the default, not given

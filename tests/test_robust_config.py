@@ -48,7 +48,7 @@ def _cases(tmp: Path) -> dict:
         "sim-bad-choice": (*sim("-p", "mode:=fast"), ["'mode'", "'fast'"], [res]),
         "sim-wrong-type": (*sim("-p", "max_steps:=abc"), ["'max_steps'", "expected int"], [res]),
         "sim-below-bound": (*sim("-p", "forecast_steps:=0"), ["'forecast_steps'", ">= 1"], [res]),
-        "sim-nan": (*sim("-p", "forecast_noise:=.nan"), ["'forecast_noise'"], [res]),
+        "sim-nan": (*sim("-p", "real_time_factor:=.nan"), ["'real_time_factor'"], [res]),
         "sim-malformed-rule": (*sim("-p", "max_steps"), ["cannot start ROS", "-p max_steps"], [res]),
         "sim-missing-params-file": (*sim("--params-file", str(tmp / "none.params.yaml")),
                                     ["cannot start ROS", "none.params.yaml"], [res]),

@@ -7,12 +7,14 @@ import time
 import numpy as np
 import pytest
 
-from mfd_bags.evaluate import decode_run, recorded_metrics, rerun_coordinator
+from mfd_bags import replay
+from mfd_bags.evaluate import decode_run, recorded_config, recorded_metrics, rerun_coordinator
 from mfd_bags.recorder_node import RecorderNode
 from mfd_bags.storage import read_bag
+from mfd_coordinator import config as config_module
+from mfd_coordinator.config import CoordinatorConfig
 from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.lp.problem import ProblemSettings
-from mfd_coordinator.ros import coordinator_node
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.messages import dims_of, state_from_msg
@@ -98,6 +100,32 @@ def test_rerunning_the_coordinator_on_the_bag_gives_the_same_commands(recorded):
     cmp = rerun_coordinator(NET, decode_run(read_bag(bag_path), DIMS))
     assert cmp.compared == N + 1 and cmp.max_diff == 0.0 and cmp.status_mismatches == []
     assert cmp.no_forecast == cmp.missing_recorded == []
+
+
+# every setting here differs from CoordinatorConfig's default
+NON_DEFAULT = dict(strategy="sp", control_period=2, execution="measured", terminal_clearance=["regions", "chargers"],
+                   warm_iteration_limit=50)
+
+
+def test_a_bag_recorded_with_other_settings_replays_with_them_to_zero_differences(ros, tmp_path, capsys):
+    sim, coord, rec = _suite(ros, tmp_path, coord_params=NON_DEFAULT)
+    _run(ros, sim)
+    rec.close()
+    run = decode_run(read_bag(tmp_path / "bag"), DIMS)
+    assert run.invalid == [] and run.config == coord.config.as_dict()
+    want = CoordinatorConfig().replace(horizon=H, **{**NON_DEFAULT, "terminal_clearance": ("regions", "chargers")})
+    assert recorded_config(run) == coord.config == want
+    cmp = rerun_coordinator(NET, run)
+    assert cmp.compared == N + 1 and cmp.max_diff == 0.0 and cmp.status_mismatches == []
+    # the defaults do not reproduce it: the recorded configuration is what makes the replay exact
+    assert rerun_coordinator(NET, run, CoordinatorConfig().replace(horizon=H)).max_diff > 0.01
+    # mfd-replay does the same from the bag alone
+    assert replay.main(["coordinator", str(tmp_path / "bag"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["max_abs_diff"] == 0.0 and result["config_recorded"] and result["config"] == run.config
+    # a setting given on its command line replaces the recorded one (a what-if re-run)
+    assert replay.main(["coordinator", str(tmp_path / "bag"), "--json", "--strategy", "proposed"]) == 1
+    assert json.loads(capsys.readouterr().out)["config"]["problem"]["strategy"] == "proposed"
 
 
 def test_replayed_bag_delivers_the_recorded_commands(recorded):
@@ -194,7 +222,7 @@ def test_a_slow_solve_does_not_starve_the_executor(ros, tmp_path, monkeypatch, r
             time.sleep(0.3)
             return super().step(state, forecast)
 
-    monkeypatch.setattr(coordinator_node, "Coordinator", Slow)
+    monkeypatch.setattr(config_module, "Coordinator", Slow)  # what the node builds its coordinator with
     sim, coord, _ = _suite(ros, tmp_path, record=False)
     ticks = []
     ros.node("clock").create_timer(0.01, lambda: ticks.append(time.monotonic()))

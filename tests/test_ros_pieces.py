@@ -9,13 +9,14 @@ import pytest
 
 from mfd_bags.storage import BagWriter, qos_from_spec, read_bag, string_from_cdr, string_to_cdr
 from mfd_coordinator.coordinator import Coordinator, StepStatus
-from mfd_coordinator.lp.problem import ProblemSettings
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.ros.command_worker import CommandWorker, status_text
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.command import default_command
 from mfd_model.demand import demand_series
 from mfd_model.messages import command_text, dims_of, state_from_msg
 from mfd_model.network import load_network
+from mfd_model.uncertainty import Uncertainty
 from mfd_msgs_py import (
     COMMAND_TOPIC,
     STATE_TOPIC,
@@ -28,6 +29,7 @@ from mfd_msgs_py import (
 from mfd_msgs_py.ros_node import Param, ParamError, coerce, help_text
 from mfd_sim.command_holder import CommandHolder
 from mfd_sim.session import SimSession
+from mfd_sim.world import make_world
 from ros_harness import assert_records_equal, assert_states_equal
 
 pytestmark = pytest.mark.ros
@@ -86,16 +88,19 @@ def test_session_driven_by_messages_equals_the_closed_loop():
     assert_states_equal(sess.plant.state, ref.final_state, atol=0.0)
 
 
-def test_session_forecast_noise_is_seeded_and_off_by_default():
+def test_session_forecast_error_is_seeded_off_by_default_and_the_experiments_draw():
     sc = NET.scenario()
     exact = decode_forecast(SimSession(NET, sc, forecast_steps=7).forecast_text(), DIMS).demand
     np.testing.assert_array_equal(exact, demand_series(NET, sc, 0, 7))
-    noisy = [decode_forecast(SimSession(NET, sc, forecast_steps=7, forecast_noise=0.2, seed=s).forecast_text(),
+    unc = Uncertainty(forecast_bias=0.1, forecast_cv=0.2)
+    noisy = [decode_forecast(SimSession(NET, sc, forecast_steps=7, uncertainty=unc, seed=s).forecast_text(),
                              DIMS).demand
              for s in (1, 1, 2)]
     np.testing.assert_array_equal(noisy[0], noisy[1])
     assert not np.array_equal(noisy[0], noisy[2]) and not np.array_equal(noisy[0], exact)
     assert (noisy[0] >= 0).all()
+    # the same draw as mfd-experiment's world of that seed (one factory builds both)
+    np.testing.assert_allclose(noisy[0], make_world(NET, sc, unc, seed=1).observe.forecast(0, exact), rtol=1e-6)
 
 
 SOURCES = {"demand_noise": "poisson", "mfd_scale": [0.9, 1.0, 1.0], "mfd_region_cv": 0.1, "forecast_bias": 0.2,

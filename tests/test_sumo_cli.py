@@ -94,13 +94,14 @@ def test_scenario_uncertainty_on_sumo_keeps_the_observation_sources_and_names_th
 
 
 def test_a_run_that_raises_comes_back_as_its_failed_row_on_either_plant():
-    from mfd_experiments.runs import RunSpec
+    from mfd_coordinator.config import CoordinatorConfig
+    from mfd_experiments.run import RunSpec
     from mfd_experiments.sumo_runs import SumoRuns, mfd_runs
     from mfd_model.network import network_from_dict
 
     net = network_from_dict(small_net_dict())
-    for execute, spec in ((SumoRuns({}), RunSpec("short", "proposed", "sumo")),  # no SUMO files for it
-                          (mfd_runs, RunSpec("rush", "proposed"))):  # no such scenario
+    for execute, spec in ((SumoRuns({}), RunSpec("short", CoordinatorConfig(), "sumo")),  # no SUMO files for it
+                          (mfd_runs, RunSpec("rush", CoordinatorConfig()))):  # no such scenario
         out = execute(net, spec)
         assert out.trajectory is None and out.row["error"] and out.error == out.row["error"]
         assert out.row["scenario"] == spec.scenario and "Traceback" in out.traceback

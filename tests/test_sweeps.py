@@ -14,8 +14,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from mfd_experiments import cli, outputs, runs, summary
-from mfd_experiments.runs import RunSpec
+from mfd_coordinator.config import CoordinatorConfig
+from mfd_experiments import cli, executors, outputs, run, summary
+from mfd_experiments.run import RunSpec
 from mfd_model.network import network_from_dict
 from mfd_model.uncertainty import Uncertainty
 from test_experiments import PNG_SIGNATURE, tiny_dict, write_tiny_config
@@ -23,6 +24,8 @@ from test_experiments import PNG_SIGNATURE, tiny_dict, write_tiny_config
 pytestmark = [pytest.mark.slow, pytest.mark.process]
 
 NOISE = ["--demand-noise", "poisson", "--forecast-cv", "0.1"]
+
+H6 = CoordinatorConfig().replace(horizon=6)
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +92,7 @@ def die_on_sp_1(net, spec, report=None):
     """Kills the process that runs replication 1 of sp, as a crashed worker would be."""
     if spec.strategy == "sp" and spec.replication == 1:
         os._exit(13)
-    return runs.safe_execute(net, spec, report)
+    return run.safe_execute(net, spec, report)
 
 
 # one worker: the runs after the one that kills it must not be lost with it
@@ -98,9 +101,9 @@ def die_on_sp_1(net, spec, report=None):
 def test_a_run_whose_worker_dies_is_reported_and_the_rest_complete(config, executor, jobs):
     net = network_from_dict(tiny_dict())
     unc = Uncertainty(demand_noise="poisson")
-    specs = [RunSpec("heavy", st, horizon=6, seed=11, replication=k, uncertainty=unc)
+    specs = [RunSpec("heavy", H6.replace(strategy=st), seed=11, replication=k, uncertainty=unc)
              for st, k in (("proposed", 0), ("sp", 1), ("sp", 0), ("proposed", 1))]
-    outs = runs.run_all(net, specs, jobs=jobs, progress=False, executor=executor, execute=die_on_sp_1)
+    outs = executors.run_all(net, specs, jobs=jobs, progress=False, executor=executor, execute=die_on_sp_1)
     assert [o.spec.key for o in outs] == [s.key for s in specs]
     failed = [o.spec.key for o in outs if o.error]
     assert failed == ["heavy__sp__r1"], [o.error for o in outs]

@@ -8,8 +8,9 @@ import re
 import numpy as np
 import pytest
 
+from mfd_coordinator.config import CoordinatorConfig
 from mfd_experiments.outputs import MODEL_COLUMNS
-from mfd_experiments.runs import RunSpec, execute_run
+from mfd_experiments.run import RunSpec, execute_run
 from mfd_model.demand import demand_at, demand_series
 from mfd_model.laws import sending_flow
 from mfd_model.network import grid_network_dict, load_network, network_from_dict
@@ -20,6 +21,8 @@ from mfd_sim.world import Observation, UncertainPlant, drawn_demand, lognormal_f
 
 NET = load_network()
 HEAVY = NET.scenario("heavy")
+
+H6 = CoordinatorConfig().replace(horizon=6)  # proposed, a short horizon
 
 
 def small_net(**uncertainty):
@@ -168,11 +171,11 @@ def test_zero_noise_gives_the_deterministic_run_exactly():
     zero = Uncertainty(demand_noise="lognormal", demand_cv=0.0, forecast_bias=0.0, forecast_cv=0.0,
                        mfd_scale=(1.0, 1.0, 1.0), mfd_region_cv=0.0, mfd_scatter_cv=0.0, measurement_cv=0.0)
     assert zero.changes_plant and not zero.changes_observation
-    base = execute_run(net, RunSpec("s", "proposed", horizon=6, seed=4))
-    same = execute_run(net, RunSpec("s", "proposed", horizon=6, seed=4, replication=3, uncertainty=zero))
+    base = execute_run(net, RunSpec("s", H6, seed=4))
+    same = execute_run(net, RunSpec("s", H6, seed=4, replication=3, uncertainty=zero))
     for c in MODEL_COLUMNS:
         assert same.row[c] == base.row[c] or (np.isnan(same.row[c]) and np.isnan(base.row[c])), c
-    noisy = execute_run(net, RunSpec("s", "proposed", horizon=6, seed=4, uncertainty=Uncertainty(
+    noisy = execute_run(net, RunSpec("s", H6, seed=4, uncertainty=Uncertainty(
         demand_noise="poisson", forecast_cv=0.2, measurement_cv=0.1)))
     assert noisy.row["vehicles_requested"] != base.row["vehicles_requested"]
     assert noisy.row["conservation_max_rel_error"] < 1e-9 and noisy.row["all_exited"]
@@ -182,8 +185,8 @@ def test_the_draws_do_not_depend_on_the_strategy():
     """Paired comparisons: two strategies of one replication meet the same arrivals."""
     net = small_net()
     unc = Uncertainty(demand_noise="poisson")
-    a = execute_run(net, RunSpec("s", "proposed", horizon=6, seed=4, replication=1, uncertainty=unc))
-    b = execute_run(net, RunSpec("s", "sp", horizon=6, seed=4, replication=1, uncertainty=unc))
+    a = execute_run(net, RunSpec("s", H6, seed=4, replication=1, uncertainty=unc))
+    b = execute_run(net, RunSpec("s", H6.replace(strategy="sp"), seed=4, replication=1, uncertainty=unc))
     n = min(len(a.trajectory["demand"]), len(b.trajectory["demand"]))
     np.testing.assert_array_equal(a.trajectory["demand"][:n], b.trajectory["demand"][:n])
     assert stream(4, 1, 1, 0).random() == stream(4, 1, 1, 0).random()

@@ -5,7 +5,8 @@
   ``requested`` counter of consecutive recorded states;
 * `rerun_coordinator`: a fresh `Coordinator` answers every recorded state, in
   order, with the recorded forecast, and each new command is compared with
-  the recorded command for the same step.  With the recorded settings the
+  the recorded command for the same step.  With the recorded configuration
+  (the coordinator's /mfd/coordinator_config message, `recorded_config`) the
   differences are zero: the coordinator is deterministic, and its warm start
   sees the same sequence of problems as it did live.
 """
@@ -17,9 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mfd_bags.storage import Bag
-from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.lp.problem import ProblemSettings
-from mfd_coordinator.lp.solvers import SolverSettings
+from mfd_coordinator.config import CoordinatorConfig
 from mfd_coordinator.ros.command_worker import covering_forecast, status_text
 from mfd_model.command import COMMAND_FIELDS
 from mfd_model.messages import command_from_msg, state_from_msg
@@ -27,6 +26,7 @@ from mfd_model.metrics import RunMetrics, summarise
 from mfd_model.network import Network
 from mfd_msgs_py import (
     COMMAND_TOPIC,
+    COORDINATOR_CONFIG_TOPIC,
     FORECAST_TOPIC,
     METRICS_TOPIC,
     STATE_TOPIC,
@@ -36,6 +36,7 @@ from mfd_msgs_py import (
     MetricsMsg,
     StateMsg,
     decode_command,
+    decode_coordinator_config,
     decode_forecast,
     decode_metrics,
     decode_state,
@@ -46,6 +47,7 @@ _DECODERS = {
     FORECAST_TOPIC: decode_forecast,
     COMMAND_TOPIC: decode_command,
     METRICS_TOPIC: decode_metrics,
+    COORDINATOR_CONFIG_TOPIC: decode_coordinator_config,
 }
 
 
@@ -57,6 +59,7 @@ class RecordedRun:
     forecasts: list = field(default_factory=list)  # ForecastMsg in recording order
     commands: dict[int, CommandMsg] = field(default_factory=dict)  # by valid_from_step
     metrics: dict[int, MetricsMsg] = field(default_factory=dict)
+    config: dict | None = None  # the coordinator's configuration as it published it (the latest)
     invalid: list[tuple[str, str]] = field(default_factory=list)  # (topic, reason)
 
 
@@ -117,6 +120,8 @@ def decode_run(bag: Bag, dims: Dims) -> RecordedRun:
             run.forecasts.append(msg)
         elif m.topic == COMMAND_TOPIC:
             run.commands[msg.valid_from_step] = msg
+        elif m.topic == COORDINATOR_CONFIG_TOPIC:
+            run.config = msg.config
         else:
             run.metrics[msg.step] = msg
     return run
@@ -182,25 +187,31 @@ class CommandComparison:
         }
 
 
-def rerun_coordinator(
-    net: Network,
-    run: RecordedRun,
-    strategy: str | None = None,
-    horizon: int | None = None,
-    control_period: int = 1,
-    solver: SolverSettings | None = None,
-    tol: float = 1e-9,
-) -> CommandComparison:
+def recorded_config(run: RecordedRun) -> CoordinatorConfig:
+    """The configuration the recorded commands were made with.
+
+    The coordinator's own record of it when the bag holds one; else (a bag of
+    an older coordinator) the defaults with the strategy and horizon the
+    recorded commands name.  Raises ValueError naming a setting the record
+    gets wrong.
+    """
+    if run.config is not None:
+        return CoordinatorConfig.from_dict(run.config)
+    first = next(iter(run.commands.values()), None)
+    if first is None:
+        return CoordinatorConfig()
+    return CoordinatorConfig().replace(strategy=first.strategy, horizon=first.horizon)
+
+
+def rerun_coordinator(net: Network, run: RecordedRun, config: CoordinatorConfig | None = None,
+                      tol: float = 1e-9) -> CommandComparison:
     """Answer every recorded state with a fresh coordinator; compare with the recorded commands.
 
-    `strategy` and `horizon` default to those the recorded commands name.
-    States without a recorded command (the final state) are still answered,
-    to keep the warm start's sequence, but not compared.
+    `config` defaults to the recorded one (`recorded_config`).  States
+    without a recorded command (the final state) are still answered, to keep
+    the warm start's sequence, but not compared.
     """
-    first = next(iter(run.commands.values()), None)
-    strategy = strategy or (first.strategy if first is not None else "proposed")
-    horizon = horizon or (first.horizon if first is not None else 60)
-    coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=strategy), solver, control_period)
+    coord = (config or recorded_config(run)).coordinator(net)
     out = CommandComparison()
     for k in sorted(run.states):
         forecast = covering_forecast(((f.start_step, f.demand) for f in run.forecasts), k)  # as the node picks it

@@ -2,8 +2,9 @@
 
     mfd-replay play BAG [--rate R] [--topics T ...]      republish on the topics (ROS)
     mfd-replay metrics BAG [--config NET]                recompute the run's metrics (no ROS)
-    mfd-replay coordinator BAG [--config NET] [...]      re-run the coordinator on every recorded
-                                                         state, report how the commands differ (no ROS)
+    mfd-replay coordinator BAG [--config NET] [...]      re-run the coordinator with the recorded
+                                                         configuration on every recorded state, report
+                                                         how the commands differ (no ROS)
 
 ROS arguments for `play` follow ``--ros-args`` as for any node.
 """
@@ -16,9 +17,16 @@ import sys
 
 from rosbags.rosbag2 import ReaderError
 
-from mfd_bags.evaluate import decode_run, gaps_text, missing_steps, recorded_metrics, rerun_coordinator
+from mfd_bags.evaluate import (
+    decode_run,
+    gaps_text,
+    missing_steps,
+    recorded_config,
+    recorded_metrics,
+    rerun_coordinator,
+)
 from mfd_bags.storage import read_bag
-from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
+from mfd_coordinator.config import add_arguments, given_settings
 from mfd_model.messages import dims_of
 from mfd_model.network import ConfigError, load_network
 from mfd_msgs_py import TOPIC_QOS
@@ -43,11 +51,8 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--config", help="network YAML the run used (default: packaged manhattan16.yaml)")
         p.add_argument("--json", action="store_true", help="print JSON")
         if name == "coordinator":
-            p.add_argument("--strategy", help="default: the recorded commands' strategy")
-            p.add_argument("--horizon", type=int, help="default: the recorded commands' horizon")
-            p.add_argument("--control-period", type=int, default=1)
-            p.add_argument("--solver-route", choices=ROUTES, default="highs")
-            p.add_argument("--time-limit", type=float, default=30.0, help="seconds per solve")
+            # each defaults to the recorded configuration's; given, it replaces it (a what-if re-run)
+            add_arguments(p)
             p.add_argument("--tol", type=float, default=1e-9, help="a share differing by more counts as a difference")
     return ap
 
@@ -73,9 +78,9 @@ def coordinator(args) -> int:
     missing = missing_steps(run)
     if missing:  # re-running on a bag with gaps would compare a different run
         raise ValueError(f"bag incomplete: {gaps_text(missing)}")
-    solver = SolverSettings(route=args.solver_route, time_limit_s=args.time_limit)
-    cmp = rerun_coordinator(net, run, args.strategy, args.horizon, args.control_period, solver, args.tol)
-    result = cmp.as_dict()
+    config = recorded_config(run).replace(**given_settings(args))
+    cmp = rerun_coordinator(net, run, config, args.tol)
+    result = {**cmp.as_dict(), "config": config.as_dict(), "config_recorded": run.config is not None}
     if args.json:
         print(json.dumps(result, indent=2))
     else:

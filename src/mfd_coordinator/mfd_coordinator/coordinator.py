@@ -25,7 +25,8 @@ import numpy as np
 
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
-from mfd_coordinator.lp.problem import CoordinatorProblem, ProblemSettings, build_problem
+from mfd_coordinator.lp.problem import CoordinatorProblem, build_problem
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_model.command import default_command
 from mfd_model.demand import demand_series
@@ -124,8 +125,9 @@ class Coordinator:
 
         With no plan to fall back on (the first solve, or every plan run out),
         a failed solve leaves only the uncontrolled default command, so the
-        solve may take the whole interval the command is for.  On 144 regions
-        the first, cold solve takes about 42 s, more than the default 30 s.
+        solve may take the whole interval the command is for: a cold first
+        solve on a large network takes longer than the default limit
+        (docs/performance.md, Solver budgets).
         """
         if self.plan is not None and self.plan.valid_until >= step:
             return None
@@ -229,17 +231,6 @@ def result_of(trace: RunTrace, coord: Coordinator) -> ClosedLoopResult:
 
 
 # An open-loop plan is one large solve with no sampling interval to meet and no
-# re-solve to warm-start: HiGHS's interior point without crossover. Measured on the
-# default case at H = 180 (251k variables), two solves at a time: light / proposed 57
-# iterations in 366 s, heavy / wdm 108 in 884 s, while the dual simplex had not
-# finished after 55 CPU-minutes.
+# re-solve to warm-start: HiGHS's interior point without crossover, far faster
+# there than the dual simplex (docs/performance.md, Solver budgets).
 OPEN_LOOP_SOLVER = SolverSettings(route="highs-ipm", crossover="off", time_limit_s=4 * 3600.0)
-
-
-def open_loop_coordinator(net: Network, strategy: str, horizon: int | None, solver: SolverSettings | None):
-    """One solve over `horizon` steps (default: the run length), the demand known, hard EV fulfilment.
-
-    `solver` None: `OPEN_LOOP_SOLVER`.
-    """
-    problem = ProblemSettings(horizon=horizon or net.max_steps, strategy=strategy, fulfilment="hard")
-    return Coordinator(net, problem, solver or OPEN_LOOP_SOLVER, control_period=None)

@@ -25,11 +25,11 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from mfd_coordinator.config import SETTINGS, CoordinatorConfig, add_arguments, given_settings, open_loop_config
 from mfd_coordinator.coordinator import OPEN_LOOP_SOLVER
-from mfd_coordinator.lp.plan import EXECUTIONS
-from mfd_coordinator.lp.problem import CLEARANCE, DEFAULT_HORIZON, STRATEGIES, ProblemSettings
-from mfd_coordinator.lp.solvers import CROSSOVER, ROUTES, SolverSettings
+from mfd_coordinator.lp.settings import STRATEGIES
 from mfd_experiments import figures as figs
+from mfd_experiments.executors import EXECUTORS, run_all
 from mfd_experiments.outputs import (
     CONFIG_COPY,
     MODEL_COLUMNS,
@@ -50,13 +50,11 @@ from mfd_experiments.outputs import (
     write_json,
     write_metrics,
 )
-from mfd_experiments.runs import EXECUTORS, MODES, RunOutput, RunSpec, run_all, seed_everything
+from mfd_experiments.run import MODES, NO_CONTROL, RunOutput, RunSpec, seed_everything
 from mfd_experiments.summary import write_summary
 from mfd_model.network import ConfigError, load_network, packaged_config
 from mfd_model.uncertainty import DEMAND_NOISES, Uncertainty
 from mfd_model.uncertainty import SETTINGS as UNCERTAINTY_SETTINGS
-
-DEFAULT_CONTROL_PERIOD = 1
 
 
 class UsageError(ValueError):
@@ -113,16 +111,6 @@ def name_list(text: str) -> list[str]:
     return out
 
 
-def _clearance(text: str) -> tuple[str, ...]:
-    if text.strip() == "none":
-        return ()
-    parts = name_list(text)
-    unknown = [p for p in parts if p not in CLEARANCE]
-    if unknown:
-        raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)} (from {', '.join(CLEARANCE)}, or none)")
-    return tuple(p for p in CLEARANCE if p in parts)
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="mfd-experiment",
@@ -139,37 +127,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--mode", choices=MODES, default="mpc",
                     help="mpc: rolling horizon (default); open-loop: one solve over the whole run; mpc-lp / "
                     "open-loop-lp: the same on the LP's own model instead of the plant (its own prediction)")
-    ap.add_argument("--horizon", type=positive_int, metavar="H",
-                    help=f"prediction horizon in steps (default: {DEFAULT_HORIZON} for mpc, the run length for "
-                    "open-loop)")
-    ap.add_argument("--control-period", type=positive_int, metavar="M", default=DEFAULT_CONTROL_PERIOD,
-                    help="mpc: re-solve every M steps, executing the plan in between "
-                    f"(default: {DEFAULT_CONTROL_PERIOD})")
-    ap.add_argument("--fine-steps", type=positive_int, metavar="F",
-                    help="mpc: the LP's first F stages are one step long, the rest --coarse-step steps "
-                    "(default: every stage one step)")
-    ap.add_argument("--coarse-step", type=positive_int, metavar="S", default=1,
-                    help="mpc with --fine-steps: length in steps of the later stages (default: 1)")
-    ap.add_argument("--terminal-clearance", type=_clearance, metavar="LIST",
-                    default=ProblemSettings.terminal_clearance,
-                    help="mpc: capacity bounds added to the terminal cost-to-go, comma-separated from "
-                    f"{','.join(CLEARANCE)}, or none (default: {','.join(ProblemSettings.terminal_clearance)})")
-    ap.add_argument("--execution", choices=EXECUTIONS, default="predicted",
-                    help="mpc with M > 1: a held plan's later steps as shares of the sending flow at the state the "
-                    "plan predicted (predicted, default) or at the measured state (measured: the planned vehicles, "
-                    "min(plan, what is there))")
-    ap.add_argument("--solver", choices=ROUTES, metavar="ROUTE",
-                    help=f"solver route, one of {', '.join(ROUTES)} (default: highs; open loop: "
-                    f"{OPEN_LOOP_SOLVER.route})")
-    ap.add_argument("--crossover", choices=CROSSOVER,
-                    help="interior point's crossover to a basic solution, for cold solves (default: choose; open "
-                    f"loop: {OPEN_LOOP_SOLVER.crossover})")
-    ap.add_argument("--time-limit", type=positive_float, metavar="S",
-                    help="time limit per solve in seconds (default: the solver settings' default, "
-                    f"{SolverSettings.time_limit_s:g}; open loop: {OPEN_LOOP_SOLVER.time_limit_s:g})")
-    ap.add_argument("--warm-iterations", type=positive_int, metavar="N",
-                    help="route highs: dual simplex iterations of a warm start before the interior point takes over "
-                    "(default: the solver settings' default, 5000)")
+    add_arguments(ap, skip=("strategy",), notes={
+        "horizon": "open loop: the run length",
+        "control_period": "mpc only",
+        "fine_steps": "mpc only",
+        "fulfilment": "open loop: hard",
+        "solver_route": f"open loop: {OPEN_LOOP_SOLVER.route}",
+        "crossover": f"open loop: {OPEN_LOOP_SOLVER.crossover}",
+        "time_limit_s": f"open loop: {OPEN_LOOP_SOLVER.time_limit_s:g}",
+    })
     ap.add_argument("--jobs", type=positive_int, metavar="N",
                     help="parallel worker processes (default: usable cores, at most the number of runs)")
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed for anything random (default: 0)")
@@ -221,14 +187,13 @@ def _resolve(args) -> tuple:
     bad = [s for s in args.strategies if s not in STRATEGIES]
     if bad:
         raise UsageError(f"--strategies: unknown {', '.join(bad)} (one of {', '.join(STRATEGIES)})")
-    if args.fine_steps is not None and not args.mode.startswith("mpc"):
-        raise UsageError("--fine-steps: only for the rolling horizon (--mode mpc or mpc-lp): an open-loop plan "
-                         "executes every stage")
-    horizon = args.horizon or DEFAULT_HORIZON
-    plan_steps = ProblemSettings(horizon=horizon, fine_steps=args.fine_steps, coarse_step=args.coarse_step).plan_steps
-    if args.mode.startswith("mpc") and args.control_period > plan_steps:
-        raise UsageError(f"--control-period: {args.control_period} steps, more than the LP's {plan_steps} one-step "
-                         "stages (--fine-steps): a held plan executes only one-step stages")
+    given = given_settings(args)
+    rolling = args.mode.startswith("mpc")
+    for name in ("control_period", "fine_steps", "coarse_step", "execution"):
+        if name in given and not rolling:
+            raise UsageError(f"{_flag(name)}: only for the rolling horizon (--mode mpc or mpc-lp): an open-loop plan "
+                             "is solved once and executes every stage")
+    configs = {st: strategy_config(net, st, rolling, given, args.max_steps) for st in args.strategies}
     uncertainty = {sc: _uncertainty(args, net.scenario(sc)) for sc in scenarios}
     if any(u.active for u in uncertainty.values()):
         if args.mode.endswith("-lp"):
@@ -237,7 +202,30 @@ def _resolve(args) -> tuple:
             raise UsageError(f"--seed: must be >= 0 with uncertainty (it seeds the draws), got {args.seed}")
     if args.scheduler and args.executor != "dask":
         raise UsageError("--scheduler: only with --executor dask")
-    return config_path, net, scenarios, uncertainty
+    return config_path, net, scenarios, uncertainty, configs
+
+
+def _flag(name: str) -> str:
+    return next(s.option for s in SETTINGS if s.name == name)
+
+
+def strategy_config(net, strategy: str, rolling: bool, given: dict, max_steps: int | None) -> CoordinatorConfig | None:
+    """The strategy's coordinator: the command line's settings over the rolling horizon's or the open loop's.
+
+    None for `NO_CONTROL` (no coordinator).  Raises UsageError naming the flag of a setting that does not fit.
+    """
+    if strategy == NO_CONTROL:
+        return None
+    if rolling:
+        base = CoordinatorConfig()
+    else:  # one solve over the run, with no real time to meet (coordinator.OPEN_LOOP_SOLVER)
+        base = open_loop_config(net, strategy, min(net.max_steps, max_steps or net.max_steps))
+    try:
+        return base.replace(**{**given, "strategy": strategy})
+    except ValueError as err:
+        field, _, reason = str(err).partition(": ")
+        setting = next((s for s in SETTINGS if s.attr == field.rpartition(".")[2]), None)
+        raise UsageError(f"{setting.option if setting else field}: {reason}") from None
 
 
 def _uncertainty(args, scenario) -> Uncertainty:
@@ -276,24 +264,14 @@ def saved_outputs(out: Path, specs: list[RunSpec], fingerprint: str) -> dict[str
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config_path, net, scenarios, uncertainty = _resolve(args)
+        config_path, net, scenarios, uncertainty, configs = _resolve(args)
     except (ConfigError, UsageError) as err:
         print(f"mfd-experiment: {err}", file=sys.stderr)
         return 2
     seed_everything(args.seed)
-    rolling = args.mode.startswith("mpc")
-    horizon = args.horizon if args.horizon is not None else (DEFAULT_HORIZON if rolling else None)
-    # an open-loop plan is one solve with no real time to meet (coordinator.OPEN_LOOP_SOLVER)
-    default_solver = SolverSettings() if rolling else OPEN_LOOP_SOLVER
-    args.solver = args.solver or default_solver.route
-    args.crossover = args.crossover or default_solver.crossover
-    if args.time_limit is None and not rolling:
-        args.time_limit = OPEN_LOOP_SOLVER.time_limit_s
     reps = [None] if args.replications == 1 else list(range(args.replications))
     specs = [
-        RunSpec(sc, st, args.mode, horizon, args.control_period, args.solver, args.time_limit, args.max_steps,
-                args.seed, args.execution, args.fine_steps, args.coarse_step, args.warm_iterations, rep,
-                uncertainty[sc], args.crossover, args.terminal_clearance)
+        RunSpec(sc, configs[st], args.mode, args.max_steps, args.seed, rep, uncertainty[sc])
         for sc in scenarios
         for st in args.strategies
         for rep in reps
@@ -313,16 +291,8 @@ def main(argv: list[str] | None = None) -> int:
             "scenarios": scenarios,
             "strategies": args.strategies,
             "mode": args.mode,
-            "horizon": horizon,
-            "control_period": args.control_period,
-            "execution": args.execution,
-            "fine_steps": args.fine_steps,
-            "terminal_clearance": list(args.terminal_clearance),
-            "coarse_step": args.coarse_step,
-            "solver": args.solver,
-            "crossover": args.crossover,
-            "time_limit_s": args.time_limit,
-            "warm_iteration_limit": args.warm_iterations,
+            # every coordinator setting in force, the strategy's own (the rest are the same for all)
+            "coordinator": {st: c.as_dict() for st, c in configs.items()},
             "jobs": jobs,
             "seed": args.seed,
             "max_steps": args.max_steps,

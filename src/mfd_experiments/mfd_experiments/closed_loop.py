@@ -8,15 +8,9 @@ plant, SUMO's) can take its place.
 
 from __future__ import annotations
 
-from mfd_coordinator.coordinator import (
-    ClosedLoopResult,
-    Coordinator,
-    Observe,
-    controller,
-    open_loop_coordinator,
-    result_of,
-)
-from mfd_coordinator.lp.problem import ProblemSettings
+from mfd_coordinator.config import open_loop_config
+from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, Observe, controller, result_of
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_model.network import Network, Scenario
 from mfd_model.runner import Steppable, run
@@ -66,6 +60,6 @@ def run_open_loop(
     the plan ends the plant gets its default command.  `plant`, `observe`:
     as in `run_closed_loop`.
     """
-    coord = open_loop_coordinator(net, strategy, horizon, solver)
+    coord = open_loop_config(net, strategy, horizon, solver).coordinator(net)
     plant = plant if plant is not None else Plant(net, scenario)
     return result_of(run(plant, controller(coord, scenario, observe), None, on_step), coord)

@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, controller, open_loop_coordinator, result_of
+from mfd_coordinator.config import open_loop_config
+from mfd_coordinator.coordinator import ClosedLoopResult, Coordinator, controller, result_of
 from mfd_coordinator.lp.plan import Plan
-from mfd_coordinator.lp.problem import ProblemSettings
+from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import SolverSettings
 from mfd_model.command import PlantCommand
 from mfd_model.laws import sending_flow
@@ -106,7 +107,9 @@ class LPModelPlant:
         return rec
 
 
-def _run_on_model(net: Network, scenario: Scenario, coord: Coordinator, max_steps, on_step) -> ClosedLoopResult:
+def run_coordinator_on_lp_model(net: Network, scenario: Scenario, coord: Coordinator, max_steps=None,
+                                on_step=None) -> ClosedLoopResult:
+    """`coord` run on the LP's own model: each step's state is the prediction of the plan in force."""
     return result_of(run(LPModelPlant(net, scenario, coord), controller(coord, scenario), max_steps, on_step), coord)
 
 
@@ -120,7 +123,8 @@ def run_on_lp_model(
     on_step=None,
 ) -> ClosedLoopResult:
     """Rolling horizon on the LP's own model: each step's state is the plan's prediction."""
-    return _run_on_model(net, scenario, Coordinator(net, problem, solver, control_period), max_steps, on_step)
+    coord = Coordinator(net, problem, solver, control_period)
+    return run_coordinator_on_lp_model(net, scenario, coord, max_steps, on_step)
 
 
 def run_open_loop_on_lp_model(
@@ -132,5 +136,5 @@ def run_open_loop_on_lp_model(
     on_step=None,
 ) -> ClosedLoopResult:
     """The open-loop plan's own trajectory (one solve, demand known, hard fulfilment), to the plan's end."""
-    coord = open_loop_coordinator(net, strategy, horizon, solver)
-    return _run_on_model(net, scenario, coord, min(coord.horizon, net.max_steps), on_step)
+    coord = open_loop_config(net, strategy, horizon, solver).coordinator(net)
+    return run_coordinator_on_lp_model(net, scenario, coord, min(coord.horizon, net.max_steps), on_step)

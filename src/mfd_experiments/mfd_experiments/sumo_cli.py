@@ -1,8 +1,8 @@
 """`mfd-sumo`: the coordinator in closed loop on a SUMO microsimulation of the network.
 
     mfd-sumo [--network PATH] [--scenarios heavy] [--strategies proposed,wdm,none]
-             [--calibrate LEVELS] [--calibration-steps K] [--steps K] [--horizon H] [--control-period M]
-             [--solver ROUTE] [--time-limit S] [--seed S] [--jobs N]
+             [--calibrate LEVELS] [--calibration-steps K] [--steps K] [coordinator settings: --horizon H
+             --control-period M --solver ROUTE --time-limit S ...] [--seed S] [--jobs N]
              [--block B] [--spacing M] [--lanes N] [--speed MPS] [--no-mfd] [--no-figures]
              [--no-progress] --out DIR
 
@@ -27,9 +27,10 @@ from pathlib import Path
 
 import yaml
 
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES
-from mfd_coordinator.lp.solvers import ROUTES
-from mfd_experiments.cli import UsageError, name_list, positive_float, positive_int
+from mfd_coordinator.config import add_arguments, given_settings
+from mfd_coordinator.lp.settings import STRATEGIES
+from mfd_experiments.cli import UsageError, name_list, positive_float, positive_int, strategy_config
+from mfd_experiments.executors import run_all
 from mfd_experiments.outputs import (
     CONFIG_COPY,
     command_line,
@@ -42,8 +43,8 @@ from mfd_experiments.outputs import (
     write_json,
     write_metrics,
 )
-from mfd_experiments.runs import RunSpec, run_all, seed_everything
-from mfd_experiments.sumo_runs import NO_CONTROL, SumoRuns, mfd_runs
+from mfd_experiments.run import NO_CONTROL, RunSpec, seed_everything
+from mfd_experiments.sumo_runs import SumoRuns, mfd_runs
 from mfd_model.network import ConfigError, load_network, packaged_config
 from mfd_model.uncertainty import Uncertainty
 
@@ -70,13 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "demand ends add little to the fit")
     ap.add_argument("--steps", type=positive_int, metavar="K",
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
-    ap.add_argument("--horizon", type=positive_int, metavar="H", default=DEFAULT_HORIZON,
-                    help=f"prediction horizon in steps (default: {DEFAULT_HORIZON})")
-    ap.add_argument("--control-period", type=positive_int, metavar="M", default=1,
-                    help="re-solve every M steps (default: 1)")
-    ap.add_argument("--solver", choices=ROUTES, default="highs", metavar="ROUTE",
-                    help=f"solver route, one of {', '.join(ROUTES)} (default: highs)")
-    ap.add_argument("--time-limit", type=positive_float, metavar="S", help="time limit per solve in seconds")
+    add_arguments(ap, skip=("strategy",))
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the street network, demand and SUMO")
     ap.add_argument("--jobs", type=positive_int, metavar="N",
                     help="SUMO runs at a time, one process each (default: usable cores, at most the runs)")
@@ -116,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [s for s in args.scenarios if s not in net.scenarios]
         if unknown:
             raise UsageError(f"--scenarios: unknown {', '.join(unknown)} (the file has {', '.join(net.scenarios)})")
+        configs = {st: strategy_config(net, st, True, given_settings(args), args.steps) for st in args.strategies}
         layout = GridLayout(block=args.block, spacing_m=args.spacing, lanes=args.lanes, speed_mps=args.speed)
     except (ConfigError, UsageError) as err:
         print(f"mfd-sumo: {err}", file=sys.stderr)
@@ -126,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     info = {
         "command": command_line(argv),
-        "options": {k: v for k, v in vars(args).items()},
+        "options": {k: v for k, v in vars(args).items() if not k.startswith("config_")},
+        "coordinator": {st: None if c is None else c.as_dict() for st, c in configs.items()},
         "network_source": str(source),
         "git": git_revision(),
         "versions": package_versions(),
@@ -166,8 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         seen[sc] = unc.observation_only()
     info["options"]["uncertainty"] = {sc: u.as_dict() for sc, u in seen.items() if u.active}
     write_json(out / "run_info.json", info)
-    specs = [RunSpec(sc, st, "sumo", args.horizon, args.control_period, args.solver, args.time_limit, args.steps,
-                     args.seed, uncertainty=seen[sc]) for sc in args.scenarios for st in args.strategies]
+    specs = [RunSpec(sc, configs[st], "sumo", args.steps, args.seed, uncertainty=seen[sc])
+             for sc in args.scenarios for st in args.strategies]
     jobs = args.jobs or min(usable_cpus(), len(specs))
     progress = not args.no_progress
     if progress:

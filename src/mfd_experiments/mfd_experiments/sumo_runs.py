@@ -8,20 +8,18 @@ default command, with no coordinator (no control).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from mfd_coordinator.coordinator import Coordinator, controller, tracking_errors
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, ProblemSettings
+from mfd_coordinator.coordinator import controller, tracking_errors
 from mfd_experiments.outputs import FAILED_SOURCES, tracking_columns
-from mfd_experiments.runs import (
+from mfd_experiments.run import (
     RunOutput,
     RunSpec,
+    no_solves,
     run_safely,
-    solver_settings_of,
     step_arrays,
     step_limit,
     step_progress,
@@ -29,11 +27,9 @@ from mfd_experiments.runs import (
 )
 from mfd_model.metrics import trajectory_arrays
 from mfd_model.runner import everyone_exited, run
-from mfd_sim.plant import Plant
 from mfd_sim.sumo.bridge import SumoPlant
 from mfd_sim.sumo.scenario import SumoScenario
 
-NO_CONTROL = "none"
 SUMO_MODE = "sumo"
 
 
@@ -42,16 +38,13 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
     report = report or (lambda *a, **k: None)
     net = scn.net
     limit = step_limit(net, spec)
-    horizon = int(spec.horizon or DEFAULT_HORIZON)
-    coord = None
-    if spec.strategy != NO_CONTROL:
-        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), solver_settings_of(spec),
-                            spec.control_period)
+    coord = None if spec.config is None else spec.config.coordinator(net)
     report("start", total=limit)
     t0 = time.perf_counter()
-    _, observe = world(net, dataclasses.replace(spec, uncertainty=spec.uncertainty.observation_only()))
     with SumoPlant(scn, seed=spec.seed) as plant:
-        decide = controller(coord, scn.scenario, observe) if coord is not None else None
+        # SUMO is the world: only what the coordinator sees of it can be made uncertain
+        w = world(net, spec, plant)
+        decide = controller(coord, scn.scenario, w.observe) if coord is not None else None
         trace = run(plant, decide, limit, on_step=step_progress(report))
         vehicles = list(plant.vehicles.values())
         counts = dict(plant.counts)
@@ -73,17 +66,13 @@ def execute_mfd_run(net, spec: RunSpec, report=None) -> RunOutput:
     """The same strategy on the MFD plant (mode "mpc"; "none": the plant's default command)."""
     report = report or (lambda *a, **k: None)
     scenario = net.scenario(spec.scenario)
-    horizon = int(spec.horizon or DEFAULT_HORIZON)
-    coord = None
-    if spec.strategy != NO_CONTROL:
-        coord = Coordinator(net, ProblemSettings(horizon=horizon, strategy=spec.strategy), solver_settings_of(spec),
-                            spec.control_period)
+    coord = None if spec.config is None else spec.config.coordinator(net)
     limit = step_limit(net, spec)
     report("start", total=limit)
     t0 = time.perf_counter()
-    plant, observe = world(net, spec)
-    trace = run(plant or Plant(net, scenario), controller(coord, scenario, observe) if coord is not None else None,
-                limit, step_progress(report))
+    w = world(net, spec)
+    trace = run(w.plant, controller(coord, scenario, w.observe) if coord is not None else None, limit,
+                step_progress(report))
     row, traj = row_and_trajectory(net, scenario, spec, "mpc", trace, coord, time.perf_counter() - t0, {})
     report("done")
     return RunOutput(spec, row, traj)
@@ -113,16 +102,14 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
     statuses = trace.reports if coord is not None else []
     steps = len(records)
     tracking = tracking_errors(net, records, statuses) if coord is not None else np.full(steps, np.nan)
-    cols = step_arrays(statuses, steps) if coord is not None else _no_solves(steps)
+    cols = step_arrays(statuses, steps) if coord is not None else no_solves(steps)
     times = cols["solve_time_s"][cols["solved"]]
     demand_over = state.step * net.sampling_time_s / 60.0 >= scenario.end_min
     row = {
         "scenario": scenario.name,
         "strategy": spec.strategy,
         "mode": mode,
-        "horizon": int(spec.horizon or DEFAULT_HORIZON) if coord is not None else 0,
-        "control_period": spec.control_period if coord is not None else 0,
-        "solver": spec.solver if coord is not None else "",
+        **spec.columns(),
         **trace.metrics.as_dict(),
         "all_exited": bool(demand_over and everyone_exited(state.vehicles_present(), state.requested)),
         "vehicles_remaining": float(state.vehicles_present()),
@@ -156,9 +143,3 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
         "wall_time_s": wall,
     }
     return row, traj
-
-
-def _no_solves(steps: int) -> dict:
-    return {"solved": np.zeros(steps, dtype=bool), "solve_time_s": np.zeros(steps),
-            "source": np.full(steps, "default"), "solver_status": np.full(steps, ""),
-            "solve_method": np.full(steps, "")}

@@ -19,8 +19,8 @@ from .dims import Dims
 
 MAX_MESSAGE_BYTES = 8 * 1024 * 1024
 """Largest encoded message (UTF-8 bytes), checked before parsing so a hostile
-or runaway publisher cannot make a node parse arbitrarily large input.  A
-100-region state with 4 destinations, 3 groups and 40 release slots is ~1 MB."""
+or runaway publisher cannot make a node parse arbitrarily large input, with
+room for large networks (SCHEMAS.md, Limits and validation)."""
 
 MAX_ABS = 1e9
 """Physical bound on counts, densities, times and steps: no urban network holds
@@ -80,7 +80,7 @@ class MessageError(ValueError):
 class Spec:
     """How one message field travels: its JSON type, value rule and shape."""
 
-    kind: str  # "int" | "number" | "text" | "network" | "ids" | "edges" | "array"
+    kind: str  # "int" | "number" | "text" | "network" | "ids" | "edges" | "array" | "object"
     rule: str = "count"  # key of _RULES, for "number" and "array"
     axes: tuple = ()  # "array": Dims attribute per axis, or FREE
     ids: str = ""  # "ids": the Dims attribute the ids must equal
@@ -227,6 +227,49 @@ def _check_array(name, value, s: Spec, dims):
     return a
 
 
+OBJECT_DEPTH = 3  # "object": nested objects at most this deep (a configuration's sections)
+OBJECT_ITEMS = 256  # "object": keys and list items at most, over the whole object
+
+
+def _check_object(name, value, s: Spec, dims):
+    """A JSON object of settings: strings, numbers, booleans, nulls, lists of those, nested objects.
+
+    Only the shape is checked here; what the settings mean is the reader's
+    to check (`mfd_coordinator.config.CoordinatorConfig.from_dict`).
+    """
+    if not isinstance(value, dict):
+        raise MessageError(name, f"expected an object, got {_json_type(value)}")
+    items, todo = 0, [(name, value, 1)]
+    while todo:
+        path, obj, depth = todo.pop()
+        for key, v in obj.items():
+            items += 1
+            if items > OBJECT_ITEMS:
+                raise MessageError(name, f"more than {OBJECT_ITEMS} entries")
+            if len(key) > MAX_TEXT:
+                raise MessageError(path, f"key of length {len(key)} over {MAX_TEXT}")
+            where = f"{path}.{key}"
+            if isinstance(v, dict):
+                if depth >= OBJECT_DEPTH:
+                    raise MessageError(where, f"nested deeper than {OBJECT_DEPTH} objects")
+                todo.append((where, v, depth + 1))
+            elif isinstance(v, list):
+                items += len(v)
+                if items > OBJECT_ITEMS or not all(_is_scalar(x) for x in v):
+                    raise MessageError(where, "a list of at most a few strings, numbers or booleans expected")
+            elif not _is_scalar(v):
+                raise MessageError(where, f"unexpected {_json_type(v)}")
+    return value
+
+
+def _is_scalar(v) -> bool:
+    if isinstance(v, str):
+        return len(v) <= MAX_TEXT
+    if type(v) is float:
+        return bool(np.isfinite(v))
+    return v is None or type(v) in (bool, int)
+
+
 _CHECKS = {
     "int": _check_int,
     "number": _check_number,
@@ -235,6 +278,7 @@ _CHECKS = {
     "ids": _check_ids,
     "edges": _check_edges,
     "array": _check_array,
+    "object": _check_object,
 }
 
 

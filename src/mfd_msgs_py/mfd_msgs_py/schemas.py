@@ -1,4 +1,4 @@
-"""The four message kinds of the suite, versioned by their ``schema`` field.
+"""The message kinds of the suite, versioned by their ``schema`` field.
 
 Every message is one JSON object on a std_msgs/String topic.  Arrays are
 nested lists in the index order of the network (see `Dims`); counts are
@@ -23,6 +23,7 @@ STATE = "mfd/state@1"
 FORECAST = "mfd/forecast@1"
 COMMAND = "mfd/command@2"
 METRICS = "mfd/metrics@1"
+COORDINATOR_CONFIG = "mfd/coordinator_config@1"
 
 
 class _Message:
@@ -128,9 +129,25 @@ class MetricsMsg(_Message):
     charging: np.ndarray = spec("array", axes=("R",))
 
 
-MESSAGE_TYPES: dict[str, type] = {cls.SCHEMA: cls for cls in (StateMsg, ForecastMsg, CommandMsg, MetricsMsg)}
+@dataclass(eq=False)
+class CoordinatorConfigMsg(_Message):
+    """Coordinator -> recorders: the configuration its commands are made with, once at start (latched).
 
-Message = StateMsg | ForecastMsg | CommandMsg | MetricsMsg
+    ``config`` is `mfd_coordinator.config.CoordinatorConfig.as_dict()`: a bag
+    that holds it can be re-run with exactly those settings (`mfd-replay
+    coordinator`).  Its meaning is checked by the reader, its shape here.
+    """
+
+    SCHEMA: ClassVar[str] = COORDINATOR_CONFIG
+    network: str = spec("network")
+    config: dict = spec("object")
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    cls.SCHEMA: cls for cls in (StateMsg, ForecastMsg, CommandMsg, MetricsMsg, CoordinatorConfigMsg)
+}
+
+Message = StateMsg | ForecastMsg | CommandMsg | MetricsMsg | CoordinatorConfigMsg
 
 
 def encode_state(state: Any = None, dims: Dims | None = None, **fields) -> str:
@@ -150,6 +167,15 @@ def encode_command(command: Any = None, dims: Dims | None = None, **fields) -> s
 def encode_metrics(metrics: Any = None, dims: Dims | None = None, **fields) -> str:
     """MetricsMsg, StepRecord, dict, ... -> JSON."""
     return encode_as(MetricsMsg, metrics, dims, fields)
+
+
+def encode_coordinator_config(source: Any = None, dims: Dims | None = None, **fields) -> str:
+    """CoordinatorConfigMsg, dict, ... -> JSON; ``config=...`` gives the configuration's dict."""
+    return encode_as(CoordinatorConfigMsg, source, dims, fields)
+
+
+def decode_coordinator_config(text: str | bytes, dims: Dims | None) -> CoordinatorConfigMsg:
+    return decode_as(CoordinatorConfigMsg, text, dims)
 
 
 def decode_state(text: str | bytes, dims: Dims | None) -> StateMsg:

@@ -22,18 +22,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from .schemas import COMMAND, FORECAST, METRICS, STATE
+from .schemas import COMMAND, COORDINATOR_CONFIG, FORECAST, METRICS, STATE
 
 STATE_TOPIC = "/mfd/state"
 FORECAST_TOPIC = "/mfd/forecast"
 COMMAND_TOPIC = "/mfd/command"
 METRICS_TOPIC = "/mfd/metrics"
+COORDINATOR_CONFIG_TOPIC = "/mfd/coordinator_config"
 
 TOPIC_SCHEMAS = {
     STATE_TOPIC: STATE,
     FORECAST_TOPIC: FORECAST,
     COMMAND_TOPIC: COMMAND,
     METRICS_TOPIC: METRICS,
+    COORDINATOR_CONFIG_TOPIC: COORDINATOR_CONFIG,
 }
 """The message kind each topic carries."""
 
@@ -72,11 +74,16 @@ METRICS_QOS = QosSpec(depth=100)
 the simulator runs much faster than real time; volatile, since history is the
 bag's job, not the publisher's."""
 
+COORDINATOR_CONFIG_QOS = QosSpec(depth=1, durability="transient_local")
+"""Transient local, depth 1: published once when the coordinator starts; a
+recorder that joins later still receives it."""
+
 TOPIC_QOS = {
     STATE_TOPIC: STATE_QOS,
     FORECAST_TOPIC: FORECAST_QOS,
     COMMAND_TOPIC: COMMAND_QOS,
     METRICS_TOPIC: METRICS_QOS,
+    COORDINATOR_CONFIG_TOPIC: COORDINATOR_CONFIG_QOS,
 }
 
 

@@ -12,8 +12,6 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
-
 from mfd_model.demand import demand_series
 from mfd_model.messages import dims_of, forecast_text, state_text
 from mfd_model.metrics import RunMetrics, summarise
@@ -23,8 +21,7 @@ from mfd_model.state import InvariantViolation, StepRecord
 from mfd_model.uncertainty import Uncertainty
 from mfd_msgs_py import encode_metrics
 from mfd_sim.command_holder import CommandHolder
-from mfd_sim.plant import Plant
-from mfd_sim.world import Observation, UncertainPlant
+from mfd_sim.world import make_world
 
 
 @dataclass
@@ -42,7 +39,6 @@ class SimSession:
         scenario: Scenario,
         max_steps: int = 0,
         forecast_steps: int = 60,
-        forecast_noise: float = 0.0,
         seed: int = 0,
         plant=None,
         uncertainty: Uncertainty | None = None,
@@ -50,34 +46,20 @@ class SimSession:
     ):
         if forecast_steps < 1:
             raise ValueError(f"forecast_steps: need at least 1, got {forecast_steps}")
-        if not forecast_noise >= 0:
-            raise ValueError(f"forecast_noise: must be >= 0, got {forecast_noise}")
         self.net = net
         self.scenario = scenario
         self.dims = dims_of(net)
-        # the scenario's own sources (its network file's `uncertainty:`) unless given; drawn as
-        # mfd-experiment draws replication `replication` of `seed` (mfd_sim.world)
-        self.uncertainty = Uncertainty.of_scenario(scenario) if uncertainty is None else uncertainty
-        if self.uncertainty.active and seed < 0:
-            raise ValueError(f"seed: must be >= 0 with uncertainty (it seeds the draws), got {seed}")
-        if not (isinstance(replication, int) and replication >= 0):
-            raise ValueError(f"replication: must be a whole number >= 0, got {replication!r}")
-        unc = self.uncertainty
-        # any object with the plant's shape (`runner.Steppable`): the SUMO bridge is one, and it is
-        # the world itself: the plant-side sources apply to the MFD plant only (`ignored_sources`)
-        self.ignored_sources: tuple[str, ...] = ()
-        if plant is None:
-            plant = UncertainPlant(net, scenario, unc, seed, replication) if unc.changes_plant else Plant(net, scenario)
-        else:
-            self.ignored_sources = unc.plant_sources()
-        self.plant = plant
+        # the scenario's own sources (its network file's `uncertainty:`) unless given, drawn as
+        # mfd-experiment draws replication `replication` of `seed`; `plant`: any object with the
+        # plant's shape (`runner.Steppable`), the SUMO bridge one, which is the world itself
+        world = make_world(net, scenario, uncertainty, seed, replication, plant)
+        self.uncertainty = world.uncertainty
+        self.ignored_sources = world.ignored
+        self.plant = world.plant
         # what the published state and forecast carry: the measurement and the forecast, with their errors
-        self.observation = Observation(net, unc, seed, replication) if unc.changes_observation else None
+        self.observation = world.observe
         self.limit = net.max_steps if max_steps <= 0 else min(max_steps, net.max_steps)
         self.forecast_steps = forecast_steps
-        self.forecast_noise = forecast_noise
-        # the plant is deterministic; the seed only drives the forecast error
-        self._rng = np.random.default_rng(seed)
         self.commands = CommandHolder(net, self.dims)
         self.records: list[StepRecord] = []
         self.sources: Counter = Counter()
@@ -102,10 +84,6 @@ class SimSession:
         demand = demand_series(self.net, self.scenario, self.step, self.forecast_steps)
         if self.observation is not None:
             demand = self.observation.forecast(self.step, demand)
-        if self.forecast_noise > 0:
-            # multiplicative forecast error, clipped at zero: the plant still gets the true demand
-            noise = 1.0 + self.forecast_noise * self._rng.standard_normal(demand.shape)
-            demand = demand * np.maximum(noise, 0.0)
         return forecast_text(self.step, demand, self.dims)
 
     def offer_command(self, text: str):

@@ -40,8 +40,9 @@ DESCRIPTION = (
 PARAMS = (
     Param("network_config", "", "network YAML file; empty: the packaged 16-region Manhattan grid"),
     Param("scenario", "", "demand scenario of the network file; empty: its default_scenario"),
-    Param("seed", 0, "seed of the scenario's sources of uncertainty (its network file's uncertainty:), of "
-          "forecast_noise and of the SUMO scenario; without them the MFD plant is deterministic", minimum=0),
+    Param("seed", 0, "seed of the scenario's sources of uncertainty (its network file's uncertainty:: "
+          "forecast error, measurement noise, demand and MFD draws) and of the SUMO scenario; without them the "
+          "MFD plant is deterministic", minimum=0),
     Param("replication", 0, "which replication of the scenario's uncertainty to draw: the same draws as "
           "mfd-experiment's replication of that number with the same seed", minimum=0),
     Param("plant", "mfd", "mfd: the regional MFD plant; sumo: a SUMO microsimulation of the network "
@@ -58,7 +59,6 @@ PARAMS = (
     Param("max_steps", 0, "stop after this many steps; 0: until every vehicle has exited (max_run_min)", minimum=0),
     Param("forecast_steps", 60, "length of the published demand forecast; keep it >= the coordinator's horizon",
           minimum=1),
-    Param("forecast_noise", 0.0, "relative standard deviation of the forecast error; 0: exact forecast", minimum=0),
     Param("min_state_subscribers", 1, "before step 0, wait until this many subscribers (coordinator, "
           "recorder) match /mfd/state; 0: start at once", minimum=0),
     Param("min_metrics_subscribers", 0, "before step 0, wait until this many subscribers match /mfd/metrics",
@@ -96,7 +96,7 @@ class SimulatorNode(Node):
         scenario = net.scenario(p.scenario or None)
         self.plant = self._sumo_plant(net, scenario) if p.plant == "sumo" else None
         self.session = SimSession(
-            net, scenario, p.max_steps, p.forecast_steps, p.forecast_noise, p.seed, plant=self.plant,
+            net, scenario, p.max_steps, p.forecast_steps, p.seed, plant=self.plant,
             replication=p.replication,
         )
         self.finished = False

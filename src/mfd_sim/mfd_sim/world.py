@@ -40,11 +40,13 @@ machine and by any executor.
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
 from mfd_model.demand import demand_at
 from mfd_model.network import Network, Scenario
+from mfd_model.runner import Steppable
 from mfd_model.state import PlantState
 from mfd_model.uncertainty import Uncertainty
 from mfd_sim.plant import Plant
@@ -156,3 +158,43 @@ class Observation:
 
     def __call__(self, state: PlantState, forecast: np.ndarray) -> tuple[PlantState, np.ndarray]:
         return self.state(state), self.forecast(state.step, forecast)
+
+
+@dataclass(frozen=True)
+class World:
+    """What a run's coordinator acts on and what it sees of it.
+
+    `plant` steps the network; `observe` ``(state, forecast) -> (state,
+    forecast)`` is what the coordinator receives (None: the truth).
+    `uncertainty` is the sources in force; `ignored` names the plant-side
+    sources a given plant does not take (SUMO is the world itself).
+    """
+
+    plant: Steppable
+    observe: Observation | None
+    uncertainty: Uncertainty
+    ignored: tuple[str, ...] = ()
+
+
+def make_world(net: Network, scenario: Scenario, uncertainty: Uncertainty | None = None, seed: int = 0,
+               replication: int = 0, plant: Steppable | None = None) -> World:
+    """The world of one run: the plant and the coordinator's view of it, drawn from `seed` and `replication`.
+
+    `uncertainty` None: the scenario's own sources (its network file's
+    ``uncertainty:``).  `plant` given (a SUMO plant): it is the world, and
+    only the observation's sources apply to it.  Every command that runs a
+    plant (mfd-experiment, mfd-sumo, the simulator node) builds it here, so
+    the same seed and replication give the same draws everywhere.
+    """
+    unc = Uncertainty.of_scenario(scenario) if uncertainty is None else uncertainty
+    if unc.active and seed < 0:
+        raise ValueError(f"seed: must be >= 0 with uncertainty (it seeds the draws), got {seed}")
+    if isinstance(replication, bool) or not isinstance(replication, int) or replication < 0:
+        raise ValueError(f"replication: must be a whole number >= 0, got {replication!r}")
+    ignored: tuple[str, ...] = ()
+    if plant is None:
+        plant = UncertainPlant(net, scenario, unc, seed, replication) if unc.changes_plant else Plant(net, scenario)
+    else:
+        ignored = unc.plant_sources()
+    observe = Observation(net, unc, seed, replication) if unc.changes_observation else None
+    return World(plant, observe, unc, ignored)

@@ -11,6 +11,4 @@ simulator:
 
 coordinator:
   ros__parameters:
-    strategy: proposed
     horizon: 10
-    time_limit_s: 30.0

@@ -1,8 +1,9 @@
 # ROS 2 parameters of the suite's nodes: the default case (docs/model.md §7).
 #   ros2 run mfd_sim simulator --ros-args --params-file config/suite.params.yaml
-#   ros2 launch mfd_coordinator mfd_suite.launch.py params_file:=$PWD/config/suite.params.yaml
+#   ros2 launch mfd_bringup mfd_suite.launch.py params_file:=$PWD/config/suite.params.yaml
 #   mfd-suite --params-file config/suite.params.yaml
-# Every node reads only its own section; `<exe> --help` lists all parameters.
+# Every node reads only its own section; `<exe> --help` lists all parameters with their defaults, which
+# are written once, in the code: a setting left out here has its default.
 simulator:
   ros__parameters:
     network_config: ""          # empty: the packaged 16-region Manhattan grid
@@ -11,21 +12,15 @@ simulator:
     lockstep_timeout_s: 120.0   # longer than any solve (time_limit_s below)
     max_steps: 0                # until every vehicle has exited (at most max_run_min)
     forecast_steps: 60          # >= the coordinator's horizon
-    forecast_noise: 0.0
     seed: 0
     log_every: 10
 
 coordinator:
   ros__parameters:
     network_config: ""
-    strategy: proposed
-    horizon: 20
-    control_period: 1
-    solver_route: highs
-    time_limit_s: 30.0          # half of T_s: a command is always in time
-    hold_steps: 5
-    forecast_wait_s: 2.0
+    # strategy, horizon, control_period, solver_route, time_limit_s, ...: CoordinatorConfig's defaults
+    # (`coordinator --help`); the configuration in force goes out on /mfd/coordinator_config
 
 recorder:
   ros__parameters:
-    topics: [/mfd/command, /mfd/forecast, /mfd/metrics, /mfd/state]
+    topics: [/mfd/command, /mfd/coordinator_config, /mfd/forecast, /mfd/metrics, /mfd/state]

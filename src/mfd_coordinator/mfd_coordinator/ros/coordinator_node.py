@@ -15,13 +15,21 @@ import time
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from mfd_coordinator.coordinator import Coordinator
-from mfd_coordinator.lp.problem import DEFAULT_HORIZON, STRATEGIES, ProblemSettings
-from mfd_coordinator.lp.solvers import ROUTES, SolverSettings
+from mfd_coordinator.config import from_params, node_params
 from mfd_coordinator.ros.command_worker import CommandWorker
+from mfd_model.messages import dims_of
 from mfd_model.network import load_network
-from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
-from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
+from mfd_msgs_py import (
+    COMMAND_TOPIC,
+    COORDINATOR_CONFIG_TOPIC,
+    FORECAST_TOPIC,
+    STATE_TOPIC,
+    encode_coordinator_config,
+    from_ros,
+    qos_profile,
+    to_ros,
+)
+from mfd_msgs_py.ros_node import Param, ParamError, declare_params, overrides, run_node
 
 PROG = "coordinator"
 DESCRIPTION = (
@@ -30,19 +38,8 @@ DESCRIPTION = (
 )
 PARAMS = (
     Param("network_config", "", "network YAML file (the simulator's); empty: the packaged Manhattan grid"),
-    Param("strategy", "proposed", "control strategy (docs/model.md §5)", STRATEGIES),
-    Param("horizon", DEFAULT_HORIZON, "prediction horizon H in steps", minimum=1),
-    Param("control_period", 1, "re-solve every this many steps, executing the plan in between", minimum=1),
-    Param("fine_steps", 0, "the LP's first stages of one step; the later ones are coarse_step steps long "
-          "(0: every stage one step)", minimum=0),
-    Param("coarse_step", 1, "length in steps of the LP's stages after fine_steps", minimum=1),
-    Param("solver_route", "highs", "LP solver route", ROUTES),
-    Param("time_limit_s", 30.0, "solver time limit per solve; on failure the last plan is kept (with no plan "
-          "to fall back on, at least one sampling interval)", minimum=0, above=True),
-    Param("solver_threads", 1, "solver threads", minimum=1),
-    Param("warm_iteration_limit", -1, "route highs: dual simplex iterations of a warm start before the interior "
-          "point takes over (a count, so the choice does not depend on the machine's load; -1: from the LP's size)",
-          minimum=-1),
+    # the coordinator's settings (`mfd_coordinator.config.SETTINGS`), their defaults those of CoordinatorConfig
+    *node_params(Param),
     Param("hold_steps", 5, "a command stays valid for this many steps (the simulator holds it if no newer one comes)",
           minimum=1),
     Param("forecast_wait_s", 2.0, "how long a state may wait for a forecast covering its step", minimum=0),
@@ -69,24 +66,26 @@ class CoordinatorNode(Node):
         super().__init__("coordinator", context=context, parameter_overrides=overrides(PARAMS, params))
         p = self.p = declare_params(self, PARAMS)
         net = load_network(p.network_config or None)
-        solver = SolverSettings(route=p.solver_route, time_limit_s=p.time_limit_s, threads=p.solver_threads,
-                                warm_iteration_limit=None if p.warm_iteration_limit < 0 else p.warm_iteration_limit)
-
-        def make() -> Coordinator:
-            problem = ProblemSettings(horizon=p.horizon, strategy=p.strategy, fine_steps=p.fine_steps or None,
-                                      coarse_step=p.coarse_step)
-            return Coordinator(net, problem, solver, p.control_period)
-
+        try:
+            self.config = config = from_params(p)
+        except ValueError as err:  # settings each valid alone that do not go together
+            raise ParamError(f"parameters: {err}") from None
+        # latched: a recorder that joins later still gets the settings its bag is re-run with
+        self._config_pub = self.create_publisher(String, COORDINATOR_CONFIG_TOPIC,
+                                                 qos_profile(COORDINATOR_CONFIG_TOPIC, "publisher"))
+        self._config_pub.publish(to_ros(encode_coordinator_config(dims=dims_of(net), config=config.as_dict())))
         self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
         self._matched = p.min_command_subscribers == 0
-        self.service = CommandWorker(net, make, self._publish, self._log, p.hold_steps, p.forecast_wait_s)
+        self.service = CommandWorker(net, lambda: config.coordinator(net), self._publish, self._log, p.hold_steps,
+                                     p.forecast_wait_s)
         self.create_subscription(String, STATE_TOPIC, self._on_state, qos_profile(STATE_TOPIC))
         self.create_subscription(String, FORECAST_TOPIC, self._on_forecast, qos_profile(FORECAST_TOPIC))
         self.rejected = 0
         self.service.start()
         self.get_logger().info(
-            f"network {net.name!r}, strategy {p.strategy}, horizon {p.horizon}, control period "
-            f"{p.control_period}, solver {p.solver_route}; problem built in {self.service.coord.build_time_s:.2f} s"
+            f"network {net.name!r}, strategy {config.strategy}, horizon {config.horizon}, control period "
+            f"{config.control_period}, solver {config.solver.route}; problem built in "
+            f"{self.service.coord.build_time_s:.2f} s"
         )
 
     def _publish(self, text: str) -> None:
