@@ -9,6 +9,9 @@ from __future__ import annotations
 from mfd_model.network import grid_network_dict, network_from_dict
 
 SHORT = {"ramp_up_end_min": 2, "plateau_end_min": 6, "end_min": 8, "mean_veh_per_h": 600, "od_split": "uniform"}
+# The small case's congested demand: on one lane per direction (`CONGESTED_LAYOUT`) the streets leave free flow
+# (total time 1.6 x the short demand's, measured) and clear again after the peak
+CONGESTED = {**SHORT, "mean_veh_per_h": 3000}
 
 
 def small_net(chargers: float = 50, queue: float = 10, shares=(0.6, 0.2, 0.2), **scenario):

@@ -389,3 +389,14 @@ def test_error_names_the_source_file(tmp_path, base):
 
 def test_config_error_is_a_value_error():
     assert issubclass(ConfigError, ValueError)
+
+
+def test_the_packaged_sumo_network_ships_the_congested_cases():
+    net = load_network(packaged_config("manhattan16-sumo.yaml"))
+    heavy = net.scenario("heavy")
+    for name, factor in (("rush", 1.5), ("jam", 2.0)):
+        sc = net.scenario(name)
+        assert sc.mean_veh_per_h == factor * heavy.mean_veh_per_h
+        assert (sc.ramp_up_end_min, sc.plateau_end_min, sc.end_min) == (
+            heavy.ramp_up_end_min, heavy.plateau_end_min, heavy.end_min)
+    assert net.default_scenario == "heavy"

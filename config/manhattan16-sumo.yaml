@@ -1,0 +1,1 @@
+../src/mfd_model/mfd_model/config/manhattan16-sumo.yaml
