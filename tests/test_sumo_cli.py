@@ -105,3 +105,29 @@ def test_a_run_that_raises_comes_back_as_its_failed_row_on_either_plant():
         out = execute(net, spec)
         assert out.trajectory is None and out.row["error"] and out.error == out.row["error"]
         assert out.row["scenario"] == spec.scenario and "Traceback" in out.traceback
+
+
+@pytest.mark.slow
+def test_seeds_pair_every_strategy_with_no_control_and_count_teleports(tmp_path, network_file):
+    import json
+
+    out = tmp_path / "out"
+    rc = main(["--network", str(network_file), "--scenarios", "short", "--strategies", "proposed,none",
+               "--seeds", "2", "--seed", "5", "--steps", "4", "--block", "2", "--spacing", "150", "--horizon", "5",
+               "--time-to-teleport", "-1", "--jobs", "1", "--no-figures", "--no-progress", "--out", str(out)])
+    assert rc == 0
+    rows = json.loads((out / "metrics.json").read_text())
+    sumo = [r for r in rows if r["mode"] == "sumo"]
+    assert sorted((r["strategy"], r["replication"]) for r in sumo) == [
+        ("none", 0), ("none", 1), ("proposed", 0), ("proposed", 1)]
+    # each seed its own SUMO scenario: the departures differ between seeds, not between strategies
+    for seed in (5, 6):
+        assert (out / "sumo" / "short" / f"seed{seed}" / "uncontrolled.sumocfg").is_file()
+    with open(out / "summary_sumo" / "paired.csv", newline="") as f:
+        (paired,) = list(csv.DictReader(f))
+    assert (paired["strategy"], paired["reference"], paired["pairs"]) == ("proposed", "none", "2")
+    table = (out / "metrics.md").read_text()
+    assert "| teleports |" in table and "over the seeds" in table
+    assert json.loads((out / "run_info.json").read_text())["options"]["time_to_teleport"] == -1
+    with pytest.raises(SystemExit):
+        main(["--network", str(network_file), "--time-to-teleport", "0", "--out", str(tmp_path)])

@@ -3,7 +3,8 @@
 Every run is deterministic given its spec, so the rows are the same whichever
 executor ran them.  A worker process sends its run's progress events to the
 main process's `ProgressBoard` over a queue handed to the run with its task
-(`QueueReport`), so nothing here lives in module state.
+(`QueueReport`), so nothing here lives in module state.  `process_map` runs
+other work (the SUMO calibration's levels) in worker processes the same way.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 import queue as queue_mod
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from mfd_experiments.progress import ProgressBoard
@@ -46,6 +48,21 @@ def _worker(net: Network, spec: RunSpec, execute, report: QueueReport) -> RunOut
 
 
 EXECUTORS = ("local", "dask")
+
+
+@contextmanager
+def process_map(jobs: int):
+    """A `map(function, items)` whose calls run in `jobs` spawned worker processes, results in order.
+
+    For work that is not a `RunSpec` (the SUMO calibration's loading levels): each call
+    has a process to itself while it runs, so a library that allows one instance per
+    process (libsumo) runs once per worker at a time.  `jobs` <= 1: the builtin `map`.
+    """
+    if jobs <= 1:
+        yield map
+        return
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_limit_threads) as ex:
+        yield ex.map
 
 
 def _run_in_processes(net: Network, specs: list[RunSpec], jobs: int, board: ProgressBoard, done,

@@ -4,7 +4,7 @@
              [--calibrate LEVELS] [--calibration-steps K] [--steps K] [coordinator settings: --horizon H
              --control-period M --solver ROUTE --time-limit S ...] [--seed S] [--jobs N]
              [--block B] [--spacing M] [--lanes N] [--speed MPS] [--no-mfd] [--no-figures]
-             [--no-progress] --out DIR
+             [--metering gates|signals] [--no-progress] --out DIR
 
 Writes to DIR: `metrics.csv` / `.json` / `.md` with `mfd-experiment`'s columns (mode "sumo"
 for the SUMO runs, "mpc" for the same strategies on the MFD plant), `runs/*.npz`,
@@ -30,7 +30,7 @@ import yaml
 from mfd_coordinator.config import add_arguments, given_settings
 from mfd_coordinator.lp.settings import STRATEGIES
 from mfd_experiments.cli import UsageError, name_list, positive_float, positive_int, strategy_config
-from mfd_experiments.executors import run_all
+from mfd_experiments.executors import process_map, run_all
 from mfd_experiments.outputs import (
     CONFIG_COPY,
     command_line,
@@ -44,9 +44,11 @@ from mfd_experiments.outputs import (
     write_metrics,
 )
 from mfd_experiments.run import NO_CONTROL, RunSpec, seed_everything
-from mfd_experiments.sumo_runs import SumoRuns, mfd_runs
+from mfd_experiments.summary import write_summary
+from mfd_experiments.sumo_runs import TELEPORT_S, SumoRuns, mfd_runs
 from mfd_model.network import ConfigError, load_network, packaged_config
 from mfd_model.uncertainty import Uncertainty
+from mfd_sim.sumo.metering import METERING
 
 SUMO_STRATEGIES = (*STRATEGIES, NO_CONTROL)
 
@@ -64,7 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"comma-separated, from {','.join(SUMO_STRATEGIES)} (default: proposed,wdm,none)")
     ap.add_argument("--calibrate", type=_levels, metavar="LEVELS",
                     help="first fit an MFD per region from uncontrolled SUMO runs at these multiples of the first "
-                    "scenario's demand (e.g. 0.25,0.5,0.75,1), and run on the fitted network file")
+                    "scenario's demand, spread over every region (e.g. 1,2,3,4); S:W: S x the demand with each of "
+                    "the scenario's origins sending W x what another region sends, which saturates the entries "
+                    "(e.g. 4:16); then run on the fitted network file.  --jobs runs the levels side by side")
     ap.add_argument("--calibration-steps", type=positive_int, metavar="K",
                     help="stop every calibration run after K steps (default: when every vehicle has exited, at most "
                     "max_run_min); past capacity a jammed SUMO run costs seconds per step, and the windows after the "
@@ -73,12 +77,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
     add_arguments(ap, skip=("strategy",))
     ap.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the street network, demand and SUMO")
+    ap.add_argument("--seeds", type=positive_int, default=1, metavar="N",
+                    help="run every (scenario, strategy) on N seeds (--seed, --seed + 1, ...: each its own "
+                    "departures and SUMO run, the same for every strategy); with N > 1 writes the mean, the 95 %% "
+                    "interval and the paired difference to no control (summary_sumo/, summary_mpc/) (default 1)")
+    ap.add_argument("--time-to-teleport", type=_teleport, default=TELEPORT_S, metavar="S",
+                    help="SUMO's --time-to-teleport: a vehicle stuck this long in a jam is moved on (counted in the "
+                    f"table's teleports); -1: never (default {TELEPORT_S:g}; SUMO's own 300 hides congestion)")
     ap.add_argument("--jobs", type=positive_int, metavar="N",
                     help="SUMO runs at a time, one process each (default: usable cores, at most the runs)")
     ap.add_argument("--block", type=positive_int, default=3, metavar="B", help="intersections per region side (3)")
     ap.add_argument("--spacing", type=positive_float, default=300.0, metavar="M", help="street length, m (300)")
     ap.add_argument("--lanes", type=positive_int, default=2, metavar="N", help="lanes per direction (2)")
     ap.add_argument("--speed", type=positive_float, default=13.89, metavar="MPS", help="speed limit, m/s (13.89)")
+    ap.add_argument("--metering", choices=METERING, default="gates",
+                    help="perimeter metering in SUMO: gates (a vehicle stopped at the end of a boundary street when "
+                    "the step's budget is used) or signals (the boundary streets' greens shortened to the budget) "
+                    "(default gates; docs/sumo.md)")
     ap.add_argument("--no-mfd", action="store_true", help="skip the same runs on the MFD plant")
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars (runs and steps, on stderr)")
@@ -86,14 +101,25 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _levels(text: str) -> list[float]:
+def _teleport(text: str) -> float:
     try:
-        levels = [float(x) for x in text.split(",") if x.strip()]
+        value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
-    if not levels or any(not x > 0 for x in levels):
-        raise argparse.ArgumentTypeError(f"need positive demand multiples, got {text!r}")
-    return levels
+        raise argparse.ArgumentTypeError(f"a number of seconds, or -1, expected, got {text!r}") from None
+    if not (value > 0 or value == -1):
+        raise argparse.ArgumentTypeError(f"must be > 0, or -1 (never), got {text!r}")
+    return value
+
+
+def _levels(text: str) -> list:
+    """Demand multiples S (spread evenly) and S:W pairs (origins weighted W), comma-separated."""
+    try:
+        items = [[float(v) for v in x.split(":")] for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers or S:W pairs: {text!r}") from None
+    if not items or any(len(x) > 2 or not all(v > 0 for v in x) for x in items):
+        raise argparse.ArgumentTypeError(f"need positive demand multiples S or S:W pairs, got {text!r}")
+    return [x[0] if len(x) == 1 else tuple(x) for x in items]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,12 +160,14 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.calibrate:
         print(f"mfd-sumo: calibrating at {args.calibrate} x {args.scenarios[0]} demand", file=sys.stderr)
-        cal = calibrate(net, args.scenarios[0], out / "calibration", args.calibrate, layout, args.seed,
-                        max_steps=args.calibration_steps,
-                        progress=lambda r: print(f"  level {r.scale:g}: {r.steps} steps, {r.wall_s:.0f} s",
-                                                 file=sys.stderr))
+        with process_map(args.jobs or min(usable_cpus(), len(args.calibrate))) as level_map:
+            cal = calibrate(net, args.scenarios[0], out / "calibration", args.calibrate, layout, args.seed,
+                            max_steps=args.calibration_steps, map_jobs=level_map,
+                            progress=lambda r: print(f"  level {r.level.label}: {r.steps} steps, {r.wall_s:.0f} s"
+                                                     f"{f' ({r.cut})' if r.cut else ''}", file=sys.stderr))
         info["calibration"] = {"levels": args.calibrate, "max_steps": args.calibration_steps, "notes": cal.notes,
-                               "wall_s": [r.wall_s for r in cal.levels], "steps": [r.steps for r in cal.levels]}
+                               "wall_s": [r.wall_s for r in cal.levels], "steps": [r.steps for r in cal.levels],
+                               "cut": [r.cut for r in cal.levels]}
         if not args.no_figures:
             calibration_figure(out / "calibration.png", cal)
         try:
@@ -153,9 +181,13 @@ def main(argv: list[str] | None = None) -> int:
     (out / CONFIG_COPY).write_text(source.read_text())
 
     scenarios, seen = {}, {}
+    seeds = [args.seed + k for k in range(args.seeds)]
     for sc in args.scenarios:
-        scenarios[sc] = build_scenario(net, sc, out / "sumo" / sc, layout, seed=args.seed)
-        write_gui_config(scenarios[sc])
+        for seed in seeds:
+            # each seed its own departures, streets of departure and arrival, and SUMO run: paired by seed
+            where = out / "sumo" / sc if args.seeds == 1 else out / "sumo" / sc / f"seed{seed}"
+            scenarios[sc, seed] = build_scenario(net, sc, where, layout, seed=seed)
+            write_gui_config(scenarios[sc, seed])
         unc = Uncertainty.of_scenario(net.scenario(sc))
         if unc.plant_sources():
             print(f"mfd-sumo: scenario {sc}: the network file's {', '.join(unc.plant_sources())} not applied "
@@ -163,32 +195,38 @@ def main(argv: list[str] | None = None) -> int:
         seen[sc] = unc.observation_only()
     info["options"]["uncertainty"] = {sc: u.as_dict() for sc, u in seen.items() if u.active}
     write_json(out / "run_info.json", info)
-    specs = [RunSpec(sc, configs[st], "sumo", args.steps, args.seed, uncertainty=seen[sc])
-             for sc in args.scenarios for st in args.strategies]
+    specs = [RunSpec(sc, configs[st], "sumo", args.steps, seed, None if args.seeds == 1 else k, seen[sc])
+             for sc in args.scenarios for k, seed in enumerate(seeds) for st in args.strategies]
     jobs = args.jobs or min(usable_cpus(), len(specs))
     progress = not args.no_progress
     if progress:
         print(f"mfd-sumo: {len(specs)} SUMO run(s), {jobs} at a time", file=sys.stderr)
-    outputs = run_all(net, specs, jobs=jobs, progress=progress, execute=SumoRuns(scenarios))
+    def save(o):  # as each run ends: a sweep stopped part way keeps what it ran
+        if o.trajectory is not None:
+            save_trajectory(out / "runs" / f"{o.row['mode']}__{o.spec.key}.npz", o.trajectory)
+
+    outputs = run_all(net, specs, jobs=jobs, progress=progress, on_done=save,
+                      execute=SumoRuns(scenarios, args.time_to_teleport, args.metering))
     mfd = []
     if not args.no_mfd:
         if progress:
             print(f"mfd-sumo: the same {len(specs)} run(s) on the MFD plant", file=sys.stderr)
         mfd_specs = [dataclasses.replace(s, mode="mpc") for s in specs]
-        mfd = run_all(net, mfd_specs, jobs=jobs, progress=progress, execute=mfd_runs)
-    for o in outputs + mfd:
-        if o.trajectory is not None:
-            save_trajectory(out / "runs" / f"{o.row['mode']}__{o.spec.scenario}__{o.spec.strategy}.npz", o.trajectory)
+        mfd = run_all(net, mfd_specs, jobs=jobs, progress=progress, on_done=save, execute=mfd_runs)
     rows = [o.row for o in outputs + mfd]
     write_metrics(out, rows)
     tables = tables_text(rows)
+    if args.seeds > 1:
+        tables += "\n" + seeds_text(out, rows, args.strategies)
     (out / "metrics.md").write_text(tables)
     if not args.no_figures:
         from mfd_experiments.sumo_figures import accumulation_figure, travel_times_figure
 
-        for sc in args.scenarios:
-            sumo_runs = {o.spec.strategy: o.trajectory for o in outputs if o.spec.scenario == sc and o.trajectory}
-            mfd_trajectories = {o.spec.strategy: o.trajectory for o in mfd if o.spec.scenario == sc and o.trajectory}
+        for sc in args.scenarios:  # the figures show the first seed
+            sumo_runs = {o.spec.strategy: o.trajectory for o in outputs
+                         if o.spec.scenario == sc and not o.spec.replication and o.trajectory}
+            mfd_trajectories = {o.spec.strategy: o.trajectory for o in mfd
+                                if o.spec.scenario == sc and not o.spec.replication and o.trajectory}
             if sumo_runs:
                 travel_times_figure(out / f"sumo_travel_times_{sc}.png", sc, sumo_runs)
                 accumulation_figure(out / f"sumo_accumulation_{sc}.png", net, sc, sumo_runs, mfd_trajectories)
@@ -205,12 +243,37 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def tables_text(rows: list[dict]) -> str:
-    """The headline table of the SUMO runs, then of the same strategies on the MFD plant."""
+    """The headline table of the SUMO runs (with SUMO's teleports), then of the same strategies on the MFD plant."""
     parts = []
     for mode, title in (("sumo", "SUMO"), ("mpc", "MFD plant")):
         sel = [r for r in rows if r.get("mode") == mode]
         if sel:
-            parts.append(f"### {title}\n\n{markdown_table(sel)}\n")
+            table = markdown_table(sel)
+            if mode == "sumo":
+                table = _with_column(table, "teleports", [str(int(r.get("teleports", 0))) for r in sel])
+            parts.append(f"### {title}\n\n{table}\n")
+    return "\n".join(parts)
+
+
+def _with_column(table: str, name: str, values: list[str]) -> str:
+    head, rule, *body = table.splitlines()
+    return "\n".join([f"{head} {name} |", f"{rule}---|", *(f"{line} {v} |" for line, v in zip(body, values))])
+
+
+def seeds_text(out: Path, rows: list[dict], strategies: list[str]) -> str:
+    """Over the seeds, per plant: mean and 95 % interval per strategy, and each strategy paired against no control.
+
+    Writes `summary_<mode>.csv`, `paired_<mode>.csv` and `summary_<mode>.md` (mode sumo, or mpc for the MFD plant).
+    """
+    parts = []
+    for mode, title in (("sumo", "SUMO"), ("mpc", "MFD plant")):
+        sel = [r for r in rows if r.get("mode") == mode]
+        if not sel:
+            continue
+        where = out / f"summary_{mode}"
+        where.mkdir(exist_ok=True)
+        write_summary(where, sel, reference=NO_CONTROL if NO_CONTROL in strategies else strategies[0])
+        parts.append(f"### {title}, over the seeds\n\n{(where / 'summary.md').read_text()}\n")
     return "\n".join(parts)
 
 

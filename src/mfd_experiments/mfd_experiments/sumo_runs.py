@@ -31,9 +31,14 @@ from mfd_sim.sumo.bridge import SumoPlant
 from mfd_sim.sumo.scenario import SumoScenario
 
 SUMO_MODE = "sumo"
+# SUMO's own default (300 s) clears a jam by teleporting its vehicles and so hides
+# the congestion a comparison must see; a vehicle stuck this long is rather a
+# deadlock of the grid's signals, which teleporting resolves (counted per run)
+TELEPORT_S = 1800.0
 
 
-def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput:
+def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None, teleport_s: float = TELEPORT_S,
+                     metering: str = "gates") -> RunOutput:
     """`spec.strategy` on a fresh SUMO run of `scn` until every vehicle has exited (or the step limit)."""
     report = report or (lambda *a, **k: None)
     net = scn.net
@@ -41,7 +46,7 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
     coord = None if spec.config is None else spec.config.coordinator(net)
     report("start", total=limit)
     t0 = time.perf_counter()
-    with SumoPlant(scn, seed=spec.seed) as plant:
+    with SumoPlant(scn, seed=spec.seed, teleport_s=teleport_s, metering=metering) as plant:
         # SUMO is the world: only what the coordinator sees of it can be made uncertain
         w = world(net, spec, plant)
         decide = controller(coord, scn.scenario, w.observe) if coord is not None else None
@@ -58,6 +63,7 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None) -> RunOutput
         "sumo_counts": np.array([f"{k}={v}" for k, v in counts.items()]),
     }
     row, traj = row_and_trajectory(net, scn.scenario, spec, SUMO_MODE, trace, coord, wall, per_vehicle)
+    row["teleports"] = int(counts.get("teleports", 0))
     report("done")
     return RunOutput(spec, row, traj, extra={"counts": counts})
 
@@ -85,10 +91,13 @@ class SumoRuns:
     A run that raises comes back as a failed row, so the others go on.
     """
 
-    scenarios: dict  # scenario name -> SumoScenario
+    scenarios: dict  # (scenario name, seed) -> SumoScenario
+    teleport_s: float = TELEPORT_S  # SUMO's --time-to-teleport; -1: never
+    metering: str = "gates"  # SumoPlant's perimeter metering: gates or signals
 
     def __call__(self, net, spec: RunSpec, report=None) -> RunOutput:
-        return run_safely(lambda _, s, r: execute_sumo_run(self.scenarios[s.scenario], s, r), net, spec, report)
+        return run_safely(lambda _, s, r: execute_sumo_run(self.scenarios[s.scenario, s.seed], s, r, self.teleport_s,
+                                                           self.metering), net, spec, report)
 
 
 def mfd_runs(net, spec: RunSpec, report=None) -> RunOutput:
@@ -108,6 +117,7 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
     row = {
         "scenario": scenario.name,
         "strategy": spec.strategy,
+        "replication": spec.replication or 0,
         "mode": mode,
         **spec.columns(),
         **trace.metrics.as_dict(),

@@ -31,6 +31,7 @@ from mfd_model.network import load_network
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
 from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
 from mfd_sim.session import SimSession
+from mfd_sim.sumo.metering import METERING
 
 PROG = "simulator"
 DESCRIPTION = (
@@ -51,6 +52,9 @@ PARAMS = (
     Param("sumo_block", 3, "plant sumo: intersections per region side", minimum=2),
     Param("sumo_spacing_m", 300.0, "plant sumo: street length between intersections, m", minimum=60),
     Param("sumo_lanes", 2, "plant sumo: lanes per direction", minimum=1),
+    Param("sumo_metering", "gates", "plant sumo: perimeter metering by gates (a vehicle stopped at the end of a "
+          "boundary street when the step's budget is used) or by signals (the boundary streets' greens shortened to "
+          "the budget)", METERING),
     Param("mode", "lockstep", "lockstep: step when the command for the step arrived (or timeout); "
           "timer: step every T_s / real_time_factor of wall time", ("lockstep", "timer")),
     Param("real_time_factor", 60.0, "timer mode: simulated seconds per wall-clock second", minimum=0, above=True),
@@ -132,7 +136,7 @@ class SimulatorNode(Node):
         layout = GridLayout(block=p.sumo_block, spacing_m=p.sumo_spacing_m, lanes=p.sumo_lanes)
         scn = build_scenario(net, scenario, directory, layout, seed=p.seed)
         self.get_logger().info(f"SUMO scenario in {directory}: {len(scn.trips)} vehicles")
-        return SumoPlant(scn, seed=p.seed)
+        return SumoPlant(scn, seed=p.seed, metering=p.sumo_metering)
 
     def destroy_node(self):
         if getattr(self, "plant", None) is not None:

@@ -38,7 +38,10 @@ The command, step by step (`PlantCommand`'s shares):
   flow at the measured state (`sending_flow` of the network file's MFD); a vehicle
   arriving at a closed gate stops there (a red light) and keeps counting in its region;
   at the next step the gates let the held vehicles through, front first, as far as the
-  new budget goes.  The draw of where a vehicle goes uses the shares renormalised.
+  new budget goes.  With `metering="signals"` (`signals`) there are no gates: the
+  junctions where those streets end shorten the streets' greens to the same budget, and
+  a vehicle waits at their red light.  The draw of where a vehicle goes uses the shares
+  renormalised.
 """
 
 from __future__ import annotations
@@ -52,8 +55,9 @@ from mfd_model.command import PlantCommand, clamped_command, default_command, va
 from mfd_model.state import InvariantViolation, PlantState, StepRecord, empty_state, state_fields
 from mfd_sim.sumo.fleet import CHARGING, EXITED, NETWORK, PENDING, QUEUE, _Veh
 from mfd_sim.sumo.guidance import RouteGuidance
-from mfd_sim.sumo.metering import PerimeterMetering
+from mfd_sim.sumo.metering import METERING, PerimeterMetering
 from mfd_sim.sumo.scenario import CAR_TYPE, EV_TYPE, SumoScenario, Trip, sumo_binary
+from mfd_sim.sumo.signals import SignalTiming
 from mfd_sim.sumo.stations import ChargingStations
 
 _ROAD = 0x50  # traci.constants.VAR_ROAD_ID
@@ -66,13 +70,16 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
     """A SUMO run of `scn` (libsumo, in this process; one at a time).  Close it, or use `with`."""
 
     def __init__(self, scn: SumoScenario, *, seed: int | None = None, teleport_s: float = 300.0,
-                 extra_args: tuple[str, ...] = ()):
+                 extra_args: tuple[str, ...] = (), metering: str = "gates"):
         import libsumo
 
         if _open[0]:
             raise RuntimeError("SumoPlant: libsumo runs one simulation per process; close the other one first")
         if not teleport_s > 0 and teleport_s != -1:
             raise ValueError(f"teleport_s: must be positive or -1 (never), got {teleport_s!r}")
+        if metering not in METERING:
+            raise ValueError(f"metering: must be one of {', '.join(METERING)}, got {metering!r}")
+        self.metering = metering
         self.ts = libsumo
         self.scn = scn
         self.net = scn.net
@@ -121,6 +128,8 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
                "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
         libsumo.start(cmd)
         _open[0] = True
+        self.signals = (SignalTiming(libsumo, self._boundary_of, len(net.edges), self._ts)
+                         if metering == "signals" else None)
 
     # -- life cycle ---------------------------------------------------------
 
@@ -164,8 +173,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
             self._buffers[tr.origin][tr.dest][tr.group].append(tr)
             tally["demand"] += 1
         self._admit(cmd, k)
-        self._budget = self._budgets(cmd)
-        self._open_gates()
+        self._meter(cmd)
         for r in range(net.n_regions):
             self._release_budget[r] = sum(
                 cmd.queue_release[r, self.vehicles[v].trip.dest, self.vehicles[v].group] for v in self._queued[r])
@@ -191,7 +199,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
             turned_back=float(tally["turned_back"]),
             held_release=0.0,
             boundary_limited=0,
-            metered=float(len(self._gate_of)),
+            metered=float(self._held()),
             **state_fields(net, self.state),
             conservation_rel_error=rel_err,
             exits_by_destination=self._exits.copy(),

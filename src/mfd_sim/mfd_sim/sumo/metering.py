@@ -1,8 +1,13 @@
-"""Perimeter metering in SUMO: a gate at the end of each boundary street out of a metered region.
+"""Perimeter metering in SUMO: how much may leave a metered region over each boundary in a step.
+
+The budget is enforced by one of `METERING`: `gates` (the default), a gate at the end
+of each boundary street out of a metered region that stops a vehicle when the budget
+is used up; or `signals` (`signals.SignalTiming`), the greens of those streets at the
+junctions they end at, shortened to the budget.
 
 Mixed into `SumoPlant` (the rule: `bridge`); it works on the plant's book
-(`vehicles`) and its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, set up
-in `SumoPlant.__init__`).
+(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`) and its
+signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
 """
 
 from __future__ import annotations
@@ -13,9 +18,24 @@ from mfd_model.command import PlantCommand, outflow_share_sum
 from mfd_model.laws import sending_flow
 from mfd_sim.sumo.fleet import NETWORK, QUEUE_PARK_S
 
+METERING = ("gates", "signals")
+
 
 class PerimeterMetering:
-    """How many vehicles each gate lets through in a step, and closing and opening the gates."""
+    """How many vehicles each boundary lets through in a step, and the gates or signals that hold the rest."""
+
+    def _meter(self, cmd: PlantCommand) -> None:
+        """At a step's start: the step's budgets, put into effect by the gates or by the signals."""
+        budget = self._budgets(cmd)
+        if self.signals is None:
+            self._budget = budget
+            self._open_gates()
+        else:  # `_budget` stays unlimited: no vehicle is ever stopped by a gate
+            self.signals.apply(budget)
+
+    def _held(self) -> int:
+        """Vehicles metering holds after a step: stopped at the gates, or standing at the metered streets' red."""
+        return len(self._gate_of) if self.signals is None else self.signals.held()
 
     def _budgets(self, cmd: PlantCommand) -> np.ndarray:
         """(E,) vehicles that may cross each directed region edge this step; inf where nothing is metered.
