@@ -33,11 +33,13 @@ suite: setup
 	rm -rf $(OUT)/suite
 	$(BIN)/mfd-suite --params-file config/suite.params.yaml $(if $(H),--horizon $(H)) --steps 60 --out $(OUT)/suite
 
-# the default case in SUMO under the coordinator: MFD fitted from SUMO past capacity first (1-4 x heavy,
-# about 1 h 40 min), then heavy demand (docs/sumo.md)
+# the SUMO study (docs/sumo.md): the MFD fitted from SUMO past capacity (1 and 3 x heavy spread over every region,
+# 4 x heavy with the origins 16 times as loaded, each cut at 90 steps, in parallel), then the default case and the
+# congested case rush with every strategy and no control, 5 seeds paired
 sumo: setup
-	$(BIN)/mfd-sumo --calibrate 1,2,3,4 --calibration-steps 180 --scenarios heavy --strategies proposed,wdm,none \
-		$(COORD) --jobs $(JOBS) --out $(OUT)/sumo
+	@echo "make sumo: many hours on 2 cores (a SUMO run of rush takes 6-30 min of a core; wdm's, whose network jams, hours)"
+	$(BIN)/mfd-sumo --network config/manhattan16-sumo.yaml --calibrate 1,3,4:16 --calibration-steps 90 \
+		--scenarios heavy,rush --strategies proposed,wdm,nc,sp,none --seeds 5 $(COORD) --jobs $(JOBS) --out $(OUT)/sumo
 
 bench: setup
 	$(BIN)/mfd-bench --out bench-results
