@@ -86,6 +86,13 @@ class CoordinatorConfig:
             **sections[""],
         )
 
+    def offline(self) -> "CoordinatorConfig":
+        """This configuration for a run that steps its own plant: solves stop at their budgets, the clock guards.
+
+        (`SolverSettings.guard_time_limit_s`; a guard already set is kept.)
+        """
+        return dataclasses.replace(self, solver=self.solver.offline())
+
     def coordinator(self, net: Network, **kw) -> Coordinator:
         """A new coordinator of `net` with this configuration (`kw`: `Coordinator`'s other arguments)."""
         return Coordinator(net, self.problem, self.solver, self.control_period, self.execution, **kw)
@@ -236,14 +243,20 @@ SETTINGS = (
     Setting("execution", "", "execution", "a held plan's later steps as shares at the predicted or the measured "
             "state", EXECUTIONS),
     Setting("solver_route", "solver", "route", "LP solver route", ROUTES, flag="--solver"),
-    Setting("time_limit_s", "solver", "time_limit_s", "solver time limit per solve, s; on failure the last plan "
-            "is kept", minimum=0, above=True, flag="--time-limit"),
+    Setting("time_limit_s", "solver", "time_limit_s", "the deadline of a solve, s: a node's solve stops there "
+            "and the last plan is kept; an offline run's solves are counted against it", minimum=0, above=True,
+            flag="--time-limit"),
+    Setting("guard_time_limit_s", "solver", "guard_time_limit_s", "offline runs: a solve stops only at its "
+            "iteration budgets, and at this many seconds as a guard against a hung solver (0: a node's rule, the "
+            "solve stops at time_limit_s)", minimum=0, none=0.0, flag="--guard-time-limit"),
     Setting("solver_threads", "solver", "threads", "solver threads", minimum=1),
     Setting("warm_iteration_limit", "solver", "warm_iteration_limit", "route highs: dual simplex iterations of a "
             "warm start before the interior point takes over (a count, so the choice does not depend on the "
             "machine's load; -1: from the LP's size)", minimum=-1, none=-1, flag="--warm-iterations"),
     Setting("cold_iteration_limit", "solver", "cold_iteration_limit", "route highs: the same for a dual simplex "
             "started without a basis (-1: from the LP's size)", minimum=-1, none=-1),
+    Setting("ipm_iteration_limit", "solver", "ipm_iteration_limit", "HiGHS's interior point: at most this many "
+            "iterations", minimum=1),
     Setting("crossover", "solver", "crossover", "interior point's crossover to a basic solution, for cold solves",
             CROSSOVER),
     Setting("dual_edge_weight", "solver", "dual_edge_weight", "HiGHS's dual simplex pricing", tuple(EDGE_WEIGHTS)),

@@ -127,11 +127,13 @@ class Coordinator:
         a failed solve leaves only the uncontrolled default command, so the
         solve may take the whole interval the command is for: a cold first
         solve on a large network takes longer than the default limit
-        (docs/performance.md, Solver budgets).
+        (docs/performance.md, Solver budgets).  An offline run's solves stop
+        at their iteration budgets, the clock only guards: always None.
         """
-        if self.plan is not None and self.plan.valid_until >= step:
+        settings = self.lp.settings
+        if settings.guard_time_limit_s is not None or (self.plan is not None and self.plan.valid_until >= step):
             return None
-        return max(self.lp.settings.time_limit_s, self.net.sampling_time_s)
+        return max(settings.time_limit_s, self.net.sampling_time_s)
 
     def _due(self, step: int) -> bool:
         if self._last_solve_step is None:

@@ -218,7 +218,7 @@ def strategy_config(net, strategy: str, rolling: bool, given: dict, max_steps: i
     """
     if strategy == NO_CONTROL:
         return None
-    if rolling:
+    if rolling:  # (a RunSpec makes it offline: `CoordinatorConfig.offline`)
         base = CoordinatorConfig()
     else:  # one solve over the run, with no real time to meet (coordinator.OPEN_LOOP_SOLVER)
         base = open_loop_config(net, strategy, min(net.max_steps, max_steps or net.max_steps))

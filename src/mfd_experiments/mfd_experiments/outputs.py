@@ -65,12 +65,16 @@ TIMING_COLUMNS = [
     "solve_time_p99_s",
     "solve_time_max_s",
     "solve_time_total_s",
+    # solves that took longer than the node's deadline (`SolverSettings.time_limit_s`), as
+    # measured: an offline run lets them finish (docs/experiments.md, Reproducibility)
+    "solves_over_deadline",
     "build_time_s",
     "wall_time_s",
 ]
 COLUMNS = KEY_COLUMNS + MODEL_COLUMNS + TIMING_COLUMNS + ["error"]
 
-_INT_COLUMNS = {"replication", "horizon", "control_period", "steps", "solves", "solver_failures"}
+_INT_COLUMNS = {"replication", "horizon", "control_period", "steps", "solves", "solver_failures",
+                "solves_over_deadline"}
 _BOOL_COLUMNS = {"all_exited"}
 _STR_COLUMNS = {"scenario", "strategy", "mode", "solver", "error"}
 
@@ -189,10 +193,19 @@ def metrics_from_trajectory(traj: dict) -> dict:
         **tracking_columns(traj["tracking_error_veh"]),
         "solves": int(solved.sum()),
         "solver_failures": int((solved & np.isin(source, FAILED_SOURCES)).sum()),
-        "solve_time_median_s": _median(times),
-        "solve_time_p99_s": _p99(times),
-        "solve_time_max_s": float(times.max()) if times.size else 0.0,
-        "solve_time_total_s": float(times.sum()),
+        **solve_time_columns(times, float(traj.get("deadline_s", 0.0))),
+    }
+
+
+def solve_time_columns(times, deadline_s: float) -> dict:
+    """The solve-time columns of a row from the run's solve times [s] and the node's deadline (0: no solves)."""
+    t = np.asarray(times, dtype=float)
+    return {
+        "solve_time_median_s": _median(t),
+        "solve_time_p99_s": _p99(t),
+        "solve_time_max_s": float(t.max()) if t.size else 0.0,
+        "solve_time_total_s": float(t.sum()),
+        "solves_over_deadline": int((t > deadline_s).sum()) if deadline_s > 0 else 0,
     }
 
 

@@ -22,7 +22,7 @@ from mfd_coordinator.config import CoordinatorConfig
 from mfd_coordinator.coordinator import ClosedLoopResult, tracking_errors
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_experiments.lp_model import run_coordinator_on_lp_model
-from mfd_experiments.outputs import FAILED_SOURCES, run_key, tracking_columns
+from mfd_experiments.outputs import FAILED_SOURCES, run_key, solve_time_columns, tracking_columns
 from mfd_model.metrics import trajectory_arrays
 from mfd_model.network import Network
 from mfd_model.runner import everyone_exited, run
@@ -45,6 +45,12 @@ class RunSpec:
     # a sweep of several replications numbers them (0, 1, ...); None: the one run of its kind
     replication: int | None = None
     uncertainty: Uncertainty = field(default_factory=Uncertainty)  # mfd_sim.world; off by default
+
+    def __post_init__(self):
+        # a run steps its plant itself: its solves stop at their iteration budgets, the
+        # clock only guards, so its metrics do not depend on the machine's load
+        if self.config is not None:
+            object.__setattr__(self, "config", self.config.offline())
 
     @property
     def strategy(self) -> str:
@@ -201,10 +207,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         **tracking_columns(tracking),
         "solves": int(len(times)),
         "solver_failures": int(sum(1 for s in res.statuses if s.source in FAILED_SOURCES)),
-        "solve_time_median_s": float(np.median(times)) if times.size else 0.0,
-        "solve_time_p99_s": float(np.percentile(times, 99)) if times.size else 0.0,
-        "solve_time_max_s": float(times.max()) if times.size else 0.0,
-        "solve_time_total_s": float(times.sum()),
+        **solve_time_columns(times, deadline_of(spec.config)),
         "build_time_s": float(res.build_time_s),
         "wall_time_s": wall,
         "error": "",
@@ -222,6 +225,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         **spec.columns(),
         "seed": spec.seed,
         "sampling_time_s": float(net.sampling_time_s),
+        "deadline_s": deadline_of(spec.config),
         "demand_end_min": float(scenario.end_min),
         "region_ids": np.array([str(r) for r in net.region_ids]),
         "build_time_s": float(res.build_time_s),
@@ -230,6 +234,11 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
     }
     report("done")
     return RunOutput(spec, row, traj)
+
+
+def deadline_of(config: CoordinatorConfig | None) -> float:
+    """The node's deadline a run's solves are counted against [s]; 0 without a coordinator."""
+    return 0.0 if config is None else float(config.solver.time_limit_s)
 
 
 def failed_output(spec: RunSpec, err: BaseException, tb: str = "") -> RunOutput:

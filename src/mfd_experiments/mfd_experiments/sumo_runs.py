@@ -14,10 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfd_coordinator.coordinator import controller, tracking_errors
-from mfd_experiments.outputs import FAILED_SOURCES, tracking_columns
+from mfd_experiments.outputs import FAILED_SOURCES, solve_time_columns, tracking_columns
 from mfd_experiments.run import (
     RunOutput,
     RunSpec,
+    deadline_of,
     no_solves,
     run_safely,
     step_arrays,
@@ -126,10 +127,7 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
         **tracking_columns(tracking),
         "solves": int(cols["solved"].sum()),
         "solver_failures": int(sum(1 for s in statuses if s.source in FAILED_SOURCES)),
-        "solve_time_median_s": float(np.median(times)) if times.size else 0.0,
-        "solve_time_p99_s": float(np.percentile(times, 99)) if times.size else 0.0,
-        "solve_time_max_s": float(times.max()) if times.size else 0.0,
-        "solve_time_total_s": float(times.sum()),
+        **solve_time_columns(times, deadline_of(spec.config)),
         "build_time_s": float(coord.build_time_s) if coord is not None else 0.0,
         "wall_time_s": wall,
         "error": "",
@@ -147,6 +145,7 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
         "solver": row["solver"],
         "seed": spec.seed,
         "sampling_time_s": float(net.sampling_time_s),
+        "deadline_s": deadline_of(spec.config),
         "demand_end_min": float(scenario.end_min),
         "region_ids": np.array([str(r) for r in net.region_ids]),
         "build_time_s": row["build_time_s"],

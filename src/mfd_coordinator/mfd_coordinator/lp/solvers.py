@@ -15,7 +15,10 @@ values (cheap: docs/performance.md, Where the time goes) to get the conic data `
   then the interior point in the same way.  The budgets count iterations, not seconds, so
   which way a solve goes (and so the plan, where the LP has several optima)
   is the same on an idle and on a loaded machine; ``time_limit_s`` is only
-  the real-time safety net, after which the caller falls back;
+  the real-time safety net, after which the caller falls back (a node), or,
+  with ``guard_time_limit_s`` set (an offline run that steps its own plant),
+  only the deadline a solve is reported against: the solve then stops at its
+  iteration budgets (the interior point's too), or at the guard;
 * ``highs-ipm``: HiGHS interior point on the same model, cold every time;
 * ``clarabel``: Clarabel on the extracted data (``clarabel.DefaultSolver``),
   its linear solver chosen by Clarabel (``direct_solve_method = "auto"``);
@@ -30,6 +33,7 @@ solver trouble: it propagates, so it is seen instead of silently falling back.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -47,15 +51,26 @@ EDGE_WEIGHTS = {"choose": -1, "dantzig": 0, "devex": 1, "steepest-edge": 2}  # H
 ROUTES = ("highs", "highs-ipm", "clarabel", "clarabel-qdldl", "clarabel-faer", "cvxpy-clarabel", "cvxpy-highs")
 # What solver trouble raises: the solvers' own errors (HiGHS and Clarabel raise
 # RuntimeError), parameter values cvxpy refuses (ValueError), numerical failure
+# An offline run's guard against a hung solver: ten sampling intervals of the
+# default case, far beyond any solve measured (the interior point's worst at the
+# default horizon is about 25 s, docs/performance.md).
+OFFLINE_GUARD_S = 600.0
 SOLVER_ERRORS = (cp.error.SolverError, RuntimeError, ValueError, ArithmeticError, np.linalg.LinAlgError, MemoryError)
 
 
 @dataclass(frozen=True)
 class SolverSettings:
     route: str = "highs"
-    # the real-time safety net: half the sampling interval of the default case
+    # the real-time deadline: half the sampling interval of the default case
     # (the coordinator node's default too), so a command is always in time
     time_limit_s: float = 30.0
+    # None (a node): a solve stops at time_limit_s and the caller falls back.  A
+    # number (an offline run, which steps its plant itself and has no real time to
+    # meet): a solve stops only at its iteration budgets, so which solves fall back
+    # does not depend on the machine's load, and at this many seconds only as a
+    # guard against a hung solver; time_limit_s is then the deadline solves are
+    # counted against (`over_deadline`).
+    guard_time_limit_s: float | None = None
     tolerance: float = 1e-7
     # first solve of the warm-started route: "ipm" (then crossover for a basis) or "simplex"
     first_solve: str = "simplex"
@@ -68,6 +83,10 @@ class SolverSettings:
     # route "highs": the same for a dual simplex started without a basis (the
     # first solve, or after a failed one).  None: from the LP's size (`cold_budget`).
     cold_iteration_limit: int | None = None
+    # HiGHS's interior point (IPX): at most this many iterations.  It takes 55-110 on
+    # this LP (docs/performance.md, The benchmark); the budget makes a solve that
+    # would not converge stop after the same work on any machine.
+    ipm_iteration_limit: int = 1000
     # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
     # here), "devex" or "dantzig"
     dual_edge_weight: str = "choose"
@@ -82,6 +101,8 @@ class SolverSettings:
             raise ValueError(f"route: unknown solver route {self.route!r} (one of {', '.join(ROUTES)})")
         if not self.time_limit_s > 0:
             raise ValueError(f"time_limit_s: must be positive, got {self.time_limit_s!r}")
+        if self.guard_time_limit_s is not None and not self.guard_time_limit_s > 0:
+            raise ValueError(f"guard_time_limit_s: must be positive or None, got {self.guard_time_limit_s!r}")
         if self.crossover not in CROSSOVER:
             raise ValueError(f"crossover: {self.crossover!r} (one of {', '.join(CROSSOVER)})")
         if self.dual_edge_weight not in EDGE_WEIGHTS:
@@ -92,6 +113,27 @@ class SolverSettings:
                 raise ValueError(
                     f"{name}: must be a whole number of iterations >= 0 (or None: from the LP's size), got {limit!r}"
                 )
+        ipm = self.ipm_iteration_limit
+        if not isinstance(ipm, (int, np.integer)) or isinstance(ipm, bool) or ipm < 1:
+            raise ValueError(f"ipm_iteration_limit: must be a whole number of iterations >= 1, got {ipm!r}")
+
+    @property
+    def wall_limit_s(self) -> float:
+        """Where a solve stops on the clock: the guard in an offline run, else the deadline."""
+        return self.time_limit_s if self.guard_time_limit_s is None else self.guard_time_limit_s
+
+    def offline(self) -> "SolverSettings":
+        """These settings for a run that steps its own plant: the clock only guards (`guard_time_limit_s`).
+
+        A guard already set is kept; else `OFFLINE_GUARD_S`, or the deadline if that is longer.
+        """
+        if self.guard_time_limit_s is not None:
+            return self
+        return dataclasses.replace(self, guard_time_limit_s=max(OFFLINE_GUARD_S, self.time_limit_s))
+
+    def over_deadline(self, seconds: float) -> bool:
+        """Whether a solve that took `seconds` would have missed the node's deadline."""
+        return seconds > self.time_limit_s
 
 
 # The warm start's default budget grows with the LP: a cold interior point costs
@@ -229,7 +271,7 @@ class LPSolver:
     # -- routes ----------------------------------------------------------------------
     def solve(self, values: LPParameters, time_limit_s: float | None = None) -> SolveResult:
         """Solve with `values`; `time_limit_s` overrides the settings' limit for this solve."""
-        limit = self.settings.time_limit_s if time_limit_s is None else float(time_limit_s)
+        limit = self.settings.wall_limit_s if time_limit_s is None else float(time_limit_s)
         t0 = time.perf_counter()
         try:
             self.cpb.set_parameters(values)
@@ -301,13 +343,15 @@ class LPSolver:
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
             h.setOptionValue("simplex_dual_edge_weight_strategy", EDGE_WEIGHTS[self.settings.dual_edge_weight])
             method = "warm simplex" if has_basis else "cold simplex"
-        # HiGHS counts iterations per run. Only the simplex has a budget (from a
-        # basis or cold): the interior point has nothing to give way to.
+        # HiGHS counts iterations per run. The simplex gives way to the interior point
+        # at its budget (from a basis or cold); the interior point's own budget only
+        # stops a solve that would not converge.
         if method == "interior point":
             budget = MAX_ITERATIONS
         else:
             budget = self.warm_iteration_limit if has_basis else cold_budget(self.settings, self._n)
         h.setOptionValue("simplex_iteration_limit", int(budget))
+        h.setOptionValue("ipm_iteration_limit", int(self.settings.ipm_iteration_limit))
         # HiGHS measures time_limit against the instance's total run time, which
         # keeps growing across warm re-solves: give each solve its own budget.
         h.setOptionValue("time_limit", float(h.getRunTime() + limit))
@@ -375,7 +419,8 @@ class LPSolver:
     def _solve_cvxpy(self, route, t0, limit: float) -> SolveResult:
         prob = self.cpb.problem
         if route == "cvxpy-highs":
-            opts = {"solver": IPM, "run_crossover": "off", "time_limit": limit}
+            opts = {"solver": IPM, "run_crossover": "off", "time_limit": limit,
+                    "ipm_iteration_limit": int(self.settings.ipm_iteration_limit)}
             prob.solve(solver=cp.HIGHS, highs_options=opts)
         else:
             prob.solve(solver=cp.CLARABEL, time_limit=limit)
