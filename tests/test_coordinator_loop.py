@@ -437,6 +437,7 @@ def test_no_ev_waits_in_a_queue_while_a_charger_of_its_region_is_free():
     for rec in res.records:
         idle_while_queued = np.minimum(rec.queue, net.chargers - rec.charging)
         assert idle_while_queued.max() <= 1e-6, (rec.step, rec.queue, rec.charging)
+    assert res.metrics.max_wait_beside_free_chargers_steps == 0
 
 
 def test_a_held_plan_executes_its_later_steps_against_the_predicted_state():

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mfd_model.metrics import longest_wait_beside_free_chargers
 from mfd_model.runner import everyone_exited
 
 RUNS_DIR = "runs"
@@ -55,6 +56,7 @@ MODEL_COLUMNS = [
     "max_queue_veh",
     "max_density_veh_km",
     "conservation_max_rel_error",
+    "max_wait_beside_free_chargers_steps",
     "tracking_error_mean_veh",
     "tracking_error_max_veh",
     "solves",
@@ -74,7 +76,7 @@ TIMING_COLUMNS = [
 COLUMNS = KEY_COLUMNS + MODEL_COLUMNS + TIMING_COLUMNS + ["error"]
 
 _INT_COLUMNS = {"replication", "horizon", "control_period", "steps", "solves", "solver_failures",
-                "solves_over_deadline"}
+                "solves_over_deadline", "max_wait_beside_free_chargers_steps"}
 _BOOL_COLUMNS = {"all_exited"}
 _STR_COLUMNS = {"scenario", "strategy", "mode", "solver", "error"}
 
@@ -85,6 +87,7 @@ TRAJECTORY_KEYS = (
     "density",  # (steps, R) veh/km after the step
     "queue",  # (steps, R) EVs queued at each station
     "charging",  # (steps, R) EVs on chargers
+    "chargers",  # (R,) each station's chargers
     "in_network",
     "in_buffers",
     "in_queues",
@@ -190,6 +193,8 @@ def metrics_from_trajectory(traj: dict) -> dict:
         "max_queue_veh": float(np.max(traj["in_queues"], initial=0.0)),
         "max_density_veh_km": float(np.max(traj["density"], initial=0.0)),
         "conservation_max_rel_error": float(np.max(traj["conservation_rel_error"], initial=0.0)),
+        "max_wait_beside_free_chargers_steps": longest_wait_beside_free_chargers(
+            traj["queue"], traj["charging"], traj["chargers"]) if "chargers" in traj else 0,
         **tracking_columns(traj["tracking_error_veh"]),
         "solves": int(solved.sum()),
         "solver_failures": int((solved & np.isin(source, FAILED_SOURCES)).sum()),

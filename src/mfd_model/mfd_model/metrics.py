@@ -33,6 +33,9 @@ class RunMetrics:
     max_queue_veh: float
     max_density_veh_km: float
     conservation_max_rel_error: float
+    # the longest run of consecutive steps in which a station held queued EVs beside
+    # free chargers of its own (`longest_wait_beside_free_chargers`)
+    max_wait_beside_free_chargers_steps: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -62,7 +65,35 @@ def summarise(net: Network, records: list[StepRecord]) -> RunMetrics:
         max_queue_veh=max((r.in_queues for r in records), default=0.0),
         max_density_veh_km=max((float(r.density.max()) for r in records), default=0.0),
         conservation_max_rel_error=max((r.conservation_rel_error for r in records), default=0.0),
+        max_wait_beside_free_chargers_steps=longest_wait_beside_free_chargers(
+            [r.queue for r in records], [r.charging for r in records], net.chargers),
     )
+
+
+# less than this many EVs queued, or chargers free, is rounding, not waiting
+IDLE_EPS = 1e-6
+
+
+def longest_wait_beside_free_chargers(queue, charging, chargers) -> int:
+    """The longest run of consecutive steps in which some station held queued EVs and had a charger free.
+
+    `queue`, `charging`: (steps, R) EVs queued and on chargers after each step;
+    `chargers`: (R,) each station's chargers.  A queued EV can use only its own
+    region's chargers, so each station is judged alone.  A well-posed coordinator
+    keeps this near 0: the plant connects only as commanded, so a long run means
+    the plan keeps postponing a connection it could make now.
+    """
+    q = np.asarray(queue, dtype=float)
+    if q.size == 0:
+        return 0
+    free = np.asarray(chargers, dtype=float)[None, :] - np.asarray(charging, dtype=float)
+    idle = np.minimum(q, free) > IDLE_EPS
+    longest = 0
+    run = np.zeros(idle.shape[1], dtype=int)
+    for row in idle:
+        run = np.where(row, run + 1, 0)
+        longest = max(longest, int(run.max()))
+    return longest
 
 
 TRAJECTORY_TOTALS = ("in_network", "in_buffers", "in_queues", "on_chargers", "demand", "admitted", "exited",
@@ -73,10 +104,12 @@ TRAJECTORY_REGIONAL = ("density", "queue", "charging")
 def trajectory_arrays(net: Network, records: list[StepRecord]) -> dict[str, np.ndarray]:
     """Per-step series (for figures and saved trajectories): (steps,) totals, (steps, R) per region.
 
-    `step` is the step index k, `time_min` the time at the step's end.
+    `step` is the step index k, `time_min` the time at the step's end; `chargers`
+    (R,) each station's chargers, for what is judged against them.
     """
     steps = np.array([r.step for r in records], dtype=int)
-    out = {"step": steps, "time_min": (steps + 1.0) * net.sampling_time_s / 60.0}
+    out = {"step": steps, "time_min": (steps + 1.0) * net.sampling_time_s / 60.0,
+           "chargers": np.asarray(net.chargers, dtype=float)}
     for k in TRAJECTORY_REGIONAL:
         out[k] = np.array([getattr(r, k) for r in records], dtype=float).reshape(len(records), net.n_regions)
     for k in TRAJECTORY_TOTALS:

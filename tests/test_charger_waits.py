@@ -1,0 +1,61 @@
+"""The column `max_wait_beside_free_chargers_steps`: queued EVs next to free chargers of their own station.
+
+Hand-computed cases for the count, and a run on a line whose middle region is a
+saturated bottleneck (the case the column exists for: a plan that keeps
+postponing a connection so that the release falls beyond its horizon), where
+the row, the saved trajectory and the plant's records must agree.
+"""
+
+import numpy as np
+import pytest
+
+from mfd_coordinator.config import CoordinatorConfig
+from mfd_experiments.outputs import metrics_from_trajectory
+from mfd_experiments.run import RunSpec, execute_run
+from mfd_model.metrics import longest_wait_beside_free_chargers
+from mfd_model.network import network_from_dict
+from netfactory import line_dict
+
+
+def test_a_station_counts_only_while_it_has_both_a_queue_and_a_free_charger():
+    chargers = np.array([2.0, 3.0])
+    # station 0: queued for steps 0-3, a charger free at steps 1, 2 and 3 (full at step 0)
+    # station 1: chargers free throughout, a queue only at steps 0 and 3
+    queue = np.array([[1.0, 1.0], [1.0, 0.0], [2.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    charging = np.array([[2.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    assert longest_wait_beside_free_chargers(queue, charging, chargers) == 3
+    # a run is per station: station 1's steps 0 and 3 do not join station 0's
+    assert longest_wait_beside_free_chargers(queue[:, 1:], charging[:, 1:], chargers[1:]) == 1
+    # full chargers, or no queue, never count; rounding is not waiting
+    assert longest_wait_beside_free_chargers([[5.0]], [[2.0]], [2.0]) == 0
+    assert longest_wait_beside_free_chargers([[0.0], [0.0]], [[0.0], [0.0]], [2.0]) == 0
+    assert longest_wait_beside_free_chargers([[1e-9]] * 4, [[0.0]] * 4, [2.0]) == 0
+    assert longest_wait_beside_free_chargers(np.zeros((0, 2)), np.zeros((0, 2)), chargers) == 0
+
+
+@pytest.fixture(scope="module")
+def bottleneck():
+    """Origin 1 -> 2 -> 3: region 2 passes half of the demand and is the only one with chargers."""
+    groups = [{"name": "g0", "charging_steps": 0, "share": 0.9}, {"name": "ev5", "charging_steps": 5, "share": 0.1}]
+    scenarios = {"s": {"ramp_up_end_min": 10, "plateau_end_min": 60, "end_min": 80, "mean_veh_per_h": 1500}}
+    return network_from_dict(line_dict(3, groups=groups, sampling_time_s=60, max_run_min=300, scenarios=scenarios,
+                                       region={"chargers": 0.0, "queue": 0.0},
+                                       regions={2: {"q_c": 900.0, "chargers": 60.0, "queue": 200.0}}))
+
+
+def test_the_row_the_trajectory_and_the_records_agree_on_a_saturated_bottleneck(bottleneck):
+    net = bottleneck
+    out = execute_run(net, RunSpec("s", CoordinatorConfig().replace(strategy="sp")))
+    traj = out.trajectory
+    assert out.row["all_exited"]
+    queue, charging = traj["queue"], traj["charging"]
+    # the plant's records, counted here by hand: station 2's longest run of steps with
+    # EVs queued while one of its 60 chargers was free
+    idle = (queue[:, 1] > 1e-6) & (net.chargers[1] - charging[:, 1] > 1e-6)
+    longest = run = 0
+    for now in idle:
+        run = run + 1 if now else 0
+        longest = max(longest, run)
+    assert out.row["max_wait_beside_free_chargers_steps"] == longest
+    assert metrics_from_trajectory(traj)["max_wait_beside_free_chargers_steps"] == longest
+    np.testing.assert_array_equal(traj["chargers"], net.chargers)
