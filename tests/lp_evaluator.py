@@ -338,6 +338,10 @@ def clearance_bound(net, params, n_end, buf_end, que_end, conn, strategy: str, p
         for li, tau in enumerate(taus):
             late = np.arange(H) + tau - 1 >= H + s
             busy += conn[late, :, :, li].sum(axis=(0, 2))
+        # outside nc, the larger of the pool's count and the EVs queued at each station
+        # beyond its own free chargers (a queued EV cannot use another station's)
+        stuck = 0.0 if strategy == "nc" else float(np.maximum(0.0, que_end.sum(axis=(1, 2)) + busy
+                                                                    - net.chargers).sum())
         for pool in pools:
-            total += max(0.0, float(waiting[pool].sum() + busy[pool].sum() - net.chargers[pool].sum()))
+            total += max(0.0, stuck, float(waiting[pool].sum() + busy[pool].sum() - net.chargers[pool].sum()))
     return total

@@ -195,6 +195,30 @@ def test_terminal_clearance_prices_evs_left_waiting_for_a_busy_charger(route):
     assert res.objective == pytest.approx(4 + 17 + 10, rel=1e-6)
 
 
+@pytest.mark.parametrize("route", ["highs", "highs-ipm"])
+def test_the_charger_clearance_bound_keeps_queued_evs_at_their_own_station(route):
+    # The case above on a line 1 - 2: region 1's one charger busy until step 3,
+    # three EVs (tau = 4) queued at it, H = 1; region 2 has five free chargers.
+    # The network's pool is never short (3 waiting + 1 busy < 6 chargers), but a
+    # queued EV can use only its own station's: after steps 1 .. 4 the three wait
+    # beside 0, 0, 1, 1 free chargers of region 1, 3 + 3 + 2 + 2 = 10 more.
+    groups = [{"name": "g0", "charging_steps": 0, "share": 0.5}, {"name": "ev", "charging_steps": 4, "share": 0.5}]
+    net = network_from_dict(line_dict(2, groups=groups, regions={1: {"chargers": 1.0}, 2: {"chargers": 5.0}}))
+    s = state_with(net, queue=np.array([[[0.0, 3.0]], [[0.0, 0.0]]]))
+    s.release[0, 0, 1, 3] = 1.0
+    s.ev_requested += 1.0
+    s.connected += 1.0
+    plain, _, _ = solve(net, s, 1, route=route, terminal_clearance=())
+    res, par, _ = solve(net, s, 1, route=route, terminal_clearance=("chargers",))
+    assert plain.ok and res.ok
+    assert res.objective - plain.objective == pytest.approx(10.0, rel=1e-6)
+    assert_evaluator_agrees(net, par, res, transfer_cost=0.0, terminal_clearance=("chargers",))
+    # under nc the origin is a pool of its own already: the same 10
+    nc_plain, _, _ = solve(net, s, 1, route=route, terminal_clearance=(), strategy="nc")
+    nc, _, _ = solve(net, s, 1, route=route, terminal_clearance=("chargers",), strategy="nc")
+    assert nc.objective - nc_plain.objective == pytest.approx(10.0, rel=1e-6)
+
+
 @pytest.mark.parametrize("route", ROUTES)
 def test_one_region_entry_capacity_holds_demand_in_the_buffer(route):
     # Same region, empty, 30 vehicles request entry in step 0 only, H = 4.

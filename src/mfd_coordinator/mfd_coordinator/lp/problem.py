@@ -291,6 +291,14 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         cons.append(y >= 0)
         free = np.broadcast_to(pools @ net.chargers, (S, pools.shape[0]))
         cons.append(y >= cp.reshape(waiting @ pools.T, (1, pools.shape[0]), order="C") + busy @ pools.T - free)
+        if settings.strategy != "nc":
+            # one pool, but a queued EV can use only its own station's chargers: the EVs
+            # queued at r beyond r's chargers free then wait whatever the others do, so
+            # the larger of that sum and the pool's count is a lower bound too
+            stuck = cp.Variable((S, R))
+            queued = cp.reshape(que[H - 1] @ T(lay.ev_region), (1, R), order="C")
+            cons += [stuck >= 0, stuck >= queued + busy - np.broadcast_to(net.chargers, (S, R)),
+                     y[:, 0] >= cp.sum(stuck, axis=1)]
         in_system = in_system + cp.sum(y)
     objective = (
         in_system

@@ -83,7 +83,8 @@ def charger_pools(net: Network, strategy: str) -> np.ndarray:
 
     Under nc an EV charges at its origin's station and cannot leave before it
     has, so each origin is a pool of its own; otherwise an EV may charge in
-    any region, so all chargers are one pool.
+    any region, so all chargers are one pool (and `build_problem` adds that a
+    queued EV can use only its own station's).
     """
     R = net.n_regions
     if strategy == "nc":
