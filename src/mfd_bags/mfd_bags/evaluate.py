@@ -139,6 +139,8 @@ class _RecordedStep:
     on_chargers: float
     density: np.ndarray
     conservation_rel_error: float
+    queue: np.ndarray  # (R,) EVs queued after the step
+    charging: np.ndarray  # (R,) EVs on chargers after the step
 
 
 def recorded_metrics(net: Network, run: RecordedRun) -> RunMetrics:
@@ -152,11 +154,12 @@ def recorded_metrics(net: Network, run: RecordedRun) -> RunMetrics:
     records = []
     for k in steps:
         m = run.metrics[k]
-        demand = run.states[k + 1].requested - run.states[k].requested
+        after = run.states[k + 1]
+        demand = after.requested - run.states[k].requested
         records.append(
             _RecordedStep(
                 demand, m.exited, m.in_network, m.in_buffers, m.in_queues, m.on_chargers, m.density,
-                m.conservation_rel_error,
+                m.conservation_rel_error, after.queue.sum(axis=(1, 2)), after.release.sum(axis=(1, 2, 3)),
             )
         )
     return summarise(net, records)
