@@ -63,12 +63,17 @@ def test_coordinator_ok_and_its_values():
     st = _coord()
     assert (st.level, st.message) == (OK, "2 steps answered")
     assert st.values == {
-        "last_solve_time_s": "0.2", "solve_time_p99_s": "0.2", "solves_in_window": "2", "last_status": "optimal",
+        "active": "true", "last_solve_time_s": "0.2", "solve_time_p99_s": "0.2", "solves_in_window": "2",
+        "last_status": "optimal",
         "fallbacks_in_a_row": "0", "plan_age_steps": "0", "steps_answered": "2", "states_skipped": "0",
         "messages_rejected": "0", "sampling_time_s": "60.0"}
     before = _coord(solve_times=[], last_solve_time_s=None, last_status="", steps_answered=0, plan_age_steps=-1)
     assert (before.level, before.message) == (OK, "waiting for the first state")
     assert before.values["last_solve_time_s"] == before.values["solve_time_p99_s"] == ""
+    # a lifecycle node configured but not active is no fault, and says so
+    inactive = _coord(active=False)
+    assert (inactive.level, inactive.message) == (OK, "inactive, answering no state (2 steps answered)")
+    assert inactive.values["active"] == "false"
 
 
 def test_coordinator_warns_on_a_slow_solve_above_half_the_sampling_time():

@@ -260,6 +260,8 @@ SETTINGS = (
     Setting("crossover", "solver", "crossover", "interior point's crossover to a basic solution, for cold solves",
             CROSSOVER),
     Setting("dual_edge_weight", "solver", "dual_edge_weight", "HiGHS's dual simplex pricing", tuple(EDGE_WEIGHTS)),
+    Setting("dual_cost_perturbation", "solver", "dual_cost_perturbation", "HiGHS's dual simplex cost perturbation "
+            "multiplier (0: none)", minimum=0),
 )
 
 

@@ -93,7 +93,7 @@ def coordinator_status(c: Mapping) -> Status:
     last command's status, "no command sent" when none was), ``no_command``,
     ``fallbacks_in_a_row``, ``plan_age_steps`` (steps since the plan in force
     was solved, -1 without one), ``steps_answered``, ``states_skipped``,
-    ``messages_rejected``.
+    ``messages_rejected``, and ``active`` (the lifecycle state; absent: active).
     """
     times = list(c["solve_times"])
     last, ts, fallbacks = c["last_solve_time_s"], c["sampling_time_s"], c["fallbacks_in_a_row"]
@@ -107,7 +107,11 @@ def coordinator_status(c: Mapping) -> Status:
     if last is not None and last > SLOW_SOLVE_FRACTION * ts:
         warnings.append(f"last solve took {last:.3g} s > {SLOW_SOLVE_FRACTION:g} T_s ({ts:g} s)")
     fine = f"{c['steps_answered']} steps answered" if c["steps_answered"] else "waiting for the first state"
+    active = bool(c.get("active", True))
+    if not active:
+        fine = f"inactive, answering no state ({fine})"
     values = {
+        "active": active,
         "last_solve_time_s": last,
         "solve_time_p99_s": percentile(times, 99),
         "solves_in_window": len(times),
@@ -213,6 +217,13 @@ class DiagnosticsPublisher:
                 self._failed = True
                 self.node.get_logger().error(f"diagnostics failed: {type(err).__name__}: {err}")
             return Status(ERROR, f"diagnostics failed: {type(err).__name__}")
+
+    def close(self) -> None:
+        """Stop publishing (a lifecycle node's cleanup)."""
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
+            self.node.destroy_publisher(self.publisher)
+        self.publisher = self.timer = None
 
     def publish(self) -> None:
         if self.publisher is None:

@@ -90,6 +90,11 @@ class SolverSettings:
     # HiGHS's dual simplex pricing: "choose" (its default, dual steepest edge
     # here), "devex" or "dantzig"
     dual_edge_weight: str = "choose"
+    # HiGHS's dual simplex cost perturbation (its option
+    # dual_simplex_cost_perturbation_multiplier; HiGHS's default 1): the perturbation
+    # is sized from the largest cost (the held-release weight, 1e6), and 0 halved the
+    # warm iterations of heavy / wdm's jammed states (docs/performance.md, Levers measured)
+    dual_cost_perturbation: float = 1.0
     # the interior point's crossover to a basic solution, for solves that need no
     # basis after them (route highs-ipm; the warm route's own always runs it):
     # "choose" (only when IPX stops imprecise), "on" or "off"
@@ -105,6 +110,8 @@ class SolverSettings:
             raise ValueError(f"guard_time_limit_s: must be positive or None, got {self.guard_time_limit_s!r}")
         if self.crossover not in CROSSOVER:
             raise ValueError(f"crossover: {self.crossover!r} (one of {', '.join(CROSSOVER)})")
+        if not self.dual_cost_perturbation >= 0:
+            raise ValueError(f"dual_cost_perturbation: must be >= 0, got {self.dual_cost_perturbation!r}")
         if self.dual_edge_weight not in EDGE_WEIGHTS:
             raise ValueError(f"dual_edge_weight: {self.dual_edge_weight!r} (one of {', '.join(EDGE_WEIGHTS)})")
         for name in ("warm_iteration_limit", "cold_iteration_limit"):
@@ -342,6 +349,7 @@ class LPSolver:
             h.setOptionValue("solver", "simplex")
             h.setOptionValue("simplex_strategy", 1)  # dual simplex: stays dual feasible after bound changes
             h.setOptionValue("simplex_dual_edge_weight_strategy", EDGE_WEIGHTS[self.settings.dual_edge_weight])
+            h.setOptionValue("dual_simplex_cost_perturbation_multiplier", float(self.settings.dual_cost_perturbation))
             method = "warm simplex" if has_basis else "cold simplex"
         # HiGHS counts iterations per run. The simplex gives way to the interior point
         # at its budget (from a basis or cold); the interior point's own budget only

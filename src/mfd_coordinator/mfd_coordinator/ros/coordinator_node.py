@@ -1,10 +1,18 @@
-"""`coordinator`: the rolling-horizon coordinator as a ROS 2 node.
+"""`coordinator`: the rolling-horizon coordinator as a managed (lifecycle) ROS 2 node.
 
 Subscribes to /mfd/state and /mfd/forecast, publishes /mfd/command.  The
 callbacks only decode and validate (milliseconds); `CommandWorker` solves on
 its own thread, so the executor is never blocked by a solve and no state is
 dropped while one runs.  An invalid message is logged and ignored: the node
 never stops on input, and the last good plan is what it falls back on.
+
+The standard lifecycle transitions (``ros2 lifecycle set /coordinator ...``):
+configure loads the network and compiles the LP, activate starts answering
+states, deactivate stops answering (an inactive coordinator publishes no
+command; the states it is sent are counted, not solved), cleanup drops the
+LP, shutdown ends it.  With `autostart` (the default) the node configures and
+activates itself, as a plain node would; a lifecycle manager starts it with
+`autostart` false.
 """
 
 from __future__ import annotations
@@ -12,7 +20,7 @@ from __future__ import annotations
 import sys
 import time
 
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_msgs.msg import String
 
 from mfd_coordinator.config import from_params, node_params
@@ -50,41 +58,89 @@ PARAMS = (
           minimum=0),
     Param("diagnostics_period_s", DEFAULT_PERIOD_S, "publish the node's status on /diagnostics every this many "
           "seconds; 0: never", minimum=0),
+    Param("autostart", True, "configure and activate at start; false: wait for the lifecycle transitions (a "
+          "lifecycle manager)"),
 )
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 MATCH_POLL_S = 0.02
 
 
-class CoordinatorNode(Node):
+class CoordinatorNode(LifecycleNode):
     """The coordinator as a ROS node: answers every state on /mfd/state with a command on /mfd/command.
 
     `params` override the ROS parameters (`PARAMS`).  The solve runs on a
     worker thread (`CommandWorker`), so the executor keeps serving the
     subscriptions meanwhile; the first command goes out only once
     `min_command_subscribers` listen (or `startup_timeout_s` has passed).
+    Bad parameters or a bad network file fail the configure transition with
+    the reason logged; with `autostart` they raise, as a plain node's would.
     """
 
     def __init__(self, context=None, **params):
         super().__init__("coordinator", context=context, parameter_overrides=overrides(PARAMS, params))
-        p = self.p = declare_params(self, PARAMS)
-        net = load_network(p.network_config or None)
+        self.p = declare_params(self, PARAMS)
+        self.service = None
+        self.active = False
+        self.rejected = 0
+        self.ignored_inactive = 0  # states and forecasts sent while the node was not active
+        self.dropped_at_shutdown = 0  # answers solved while the node was shut down
+        self.diagnostics = None
+        self._configure_error: Exception | None = None
+        self._service_change_state.callback = self._refusing(self._service_change_state.callback)
+        self._starting = self.p.autostart
+        if self.p.autostart:
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise self._configure_error or ParamError("configure failed")
+            self.trigger_activate()
+        self._starting = False
+
+    # -- lifecycle ----------------------------------------------------------------------
+
+    def _refusing(self, change_state):
+        """The change_state service, answering "not done" for a transition that does not apply.
+
+        rclpy's own raises out of the executor there (rcl: "Transition is not
+        registered"), which would end the node on one bad request.
+        """
+        from rclpy._rclpy_pybind11 import RCLError
+
+        def guarded(request, response):
+            try:
+                return change_state(request, response)
+            except RCLError:
+                label = request.transition.label or f"id {request.transition.id}"
+                self.get_logger().warning(f"transition {label} refused: it does not apply in state "
+                                          f"{self._state_machine.current_state[1]!r}")
+                response.success = False
+                return response
+
+        return guarded
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        p = self.p
         try:
-            self.config = config = from_params(p)
-        except ValueError as err:  # settings each valid alone that do not go together
-            raise ParamError(f"parameters: {err}") from None
+            net = load_network(p.network_config or None)
+            try:
+                self.config = config = from_params(p)
+            except ValueError as err:  # settings each valid alone that do not go together
+                raise ParamError(f"parameters: {err}") from None
+        except ValueError as err:  # ParamError, ConfigError
+            self._configure_error = err
+            if not self._starting:  # at autostart it is raised, and the process says it in one line
+                self.get_logger().error(f"configure: {err}")
+            return TransitionCallbackReturn.FAILURE
         # latched: a recorder that joins later still gets the settings its bag is re-run with
         self._config_pub = self.create_publisher(String, COORDINATOR_CONFIG_TOPIC,
                                                  qos_profile(COORDINATOR_CONFIG_TOPIC, "publisher"))
         self._config_pub.publish(to_ros(encode_coordinator_config(dims=dims_of(net), config=config.as_dict())))
-        self._pub = self.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
+        self._pub = self.create_lifecycle_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
         self._matched = p.min_command_subscribers == 0
         self.service = CommandWorker(net, lambda: config.coordinator(net), self._publish, self._log, p.hold_steps,
                                      p.forecast_wait_s)
-        self.create_subscription(String, STATE_TOPIC, self._on_state, qos_profile(STATE_TOPIC))
-        self.create_subscription(String, FORECAST_TOPIC, self._on_forecast, qos_profile(FORECAST_TOPIC))
-        self.rejected = 0
-        self.dropped_at_shutdown = 0  # answers solved while the node was shut down
+        self._subs = [self.create_subscription(String, STATE_TOPIC, self._on_state, qos_profile(STATE_TOPIC)),
+                      self.create_subscription(String, FORECAST_TOPIC, self._on_forecast,
+                                               qos_profile(FORECAST_TOPIC))]
         self.diagnostics = DiagnosticsPublisher(self, f"mfd_coordinator: {self.get_name()}", net.name,
                                                 self.status, p.diagnostics_period_s)
         self.service.start()
@@ -93,6 +149,37 @@ class CoordinatorNode(Node):
             f"{config.control_period}, solver {config.solver.route}; problem built in "
             f"{self.service.coord.build_time_s:.2f} s"
         )
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self.active = True
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self.active = False
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self.active = False
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self) -> None:
+        """Undo configure: stop the solver, drop the subscriptions, publishers and LP."""
+        if self.service is None:
+            return
+        self.service.stop()
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self.destroy_lifecycle_publisher(self._pub)
+        self.destroy_publisher(self._config_pub)
+        if self.diagnostics is not None:
+            self.diagnostics.close()
+        self.service = self.diagnostics = None
 
     def _publish(self, text: str) -> None:
         """Publish a command (on the solve thread); the first waits until the subscribers have matched."""
@@ -118,6 +205,9 @@ class CoordinatorNode(Node):
         getattr(logger, level if level in LOG_LEVELS else "info")(text)
 
     def _take(self, kind: str, submit, msg) -> None:
+        if not self.active:  # configured but not active: nothing is solved, nothing published
+            self.ignored_inactive += 1
+            return
         try:
             submit(from_ros(msg))
         except (TypeError, ValueError) as err:  # MessageError is a ValueError
@@ -135,10 +225,12 @@ class CoordinatorNode(Node):
 
     def status(self):
         """The node's diagnostic status (`mfd_msgs_py.diagnostics.coordinator_status`)."""
-        return coordinator_status({**self.service.diagnostics(), "messages_rejected": self.rejected})
+        return coordinator_status({**self.service.diagnostics(), "messages_rejected": self.rejected,
+                                   "active": self.active})
 
     def close(self) -> None:
-        self.service.stop()
+        if self.service is not None:
+            self.service.stop()
 
 
 def main(argv=None) -> int:
