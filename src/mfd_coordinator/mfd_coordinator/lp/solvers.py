@@ -69,7 +69,7 @@ class SolverSettings:
     # meet): a solve stops only at its iteration budgets, so which solves fall back
     # does not depend on the machine's load, and at this many seconds only as a
     # guard against a hung solver; time_limit_s is then the deadline solves are
-    # counted against (`over_deadline`).
+    # counted against (the rows' `solves_over_deadline`).
     guard_time_limit_s: float | None = None
     tolerance: float = 1e-7
     # first solve of the warm-started route: "ipm" (then crossover for a basis) or "simplex"
@@ -137,10 +137,6 @@ class SolverSettings:
         if self.guard_time_limit_s is not None:
             return self
         return dataclasses.replace(self, guard_time_limit_s=max(OFFLINE_GUARD_S, self.time_limit_s))
-
-    def over_deadline(self, seconds: float) -> bool:
-        """Whether a solve that took `seconds` would have missed the node's deadline."""
-        return seconds > self.time_limit_s
 
 
 # The warm start's default budget grows with the LP: a cold interior point costs
