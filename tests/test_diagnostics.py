@@ -109,10 +109,10 @@ def _sim(**kw):
 def test_simulator_levels_by_command_source_and_conservation():
     st = _sim()
     assert (st.level, st.message) == (OK, "step 3")
-    assert st.values == {"step": "3", "last_command_source": "fresh", "commands_fresh": "3", "commands_held": "0",
-                         "commands_default": "0", "waiting_for_command": "true", "waited_s": "0.5",
-                         "lockstep_timeouts": "0", "commands_rejected": "0", "conservation_rel_error": "1e-15",
-                         "done": "false"}
+    assert st.values == {"active": "true", "step": "3", "last_command_source": "fresh", "commands_fresh": "3",
+                         "commands_held": "0", "commands_default": "0", "waiting_for_command": "true",
+                         "waited_s": "0.5", "lockstep_timeouts": "0", "commands_rejected": "0",
+                         "conservation_rel_error": "1e-15", "done": "false"}
     assert _sim(last_source=None, step=0, sources={}, conservation_rel_error=None).message == "waiting for step 0"
     assert (_sim(done=True).level, _sim(done=True).message) == (OK, "run over")
     assert _sim(last_source="held").level == WARN
@@ -121,6 +121,10 @@ def test_simulator_levels_by_command_source_and_conservation():
     st = _sim(conservation_rel_error=2e-9, last_source="held")
     assert st.level == ERROR and "conservation error 2e-09" in st.message and "held" in st.message
     assert _sim(conservation_rel_error=float("nan")).level == ERROR
+    # deactivated (a lifecycle manager's deactivate): it holds its state and says so
+    st = _sim(active=False)
+    assert (st.level, st.message, st.values["active"]) == (OK, "inactive, holding its state (step 3)", "false")
+    assert _sim(active=False, done=True).message == "run over"
 
 
 def _rec(**kw):
@@ -132,14 +136,18 @@ def _rec(**kw):
 def test_recorder_warns_when_idle_and_errs_on_a_failed_write():
     st = _rec()
     assert (st.level, st.message) == (OK, "5 messages written")
-    assert st.values == {f"written {COMMAND_TOPIC}": "2", f"written {STATE_TOPIC}": "3", "written_total": "5",
-                         "dropped": "0", "refused_by_view": "0", "write_errors": "0", "bag_bytes": "4096",
-                         "idle_s": "0.25"}
+    assert st.values == {"active": "true", f"written {COMMAND_TOPIC}": "2", f"written {STATE_TOPIC}": "3",
+                         "written_total": "5", "dropped": "0", "ignored_inactive": "0", "refused_by_view": "0",
+                         "write_errors": "0", "bag_bytes": "4096", "idle_s": "0.25"}
     assert (_rec(written={}, idle_s=None).level, _rec(written={}, idle_s=None).message) == (OK, "waiting for messages")
     assert _rec(idle_s=RECORDER_IDLE_S).level == OK
     assert _rec(idle_s=RECORDER_IDLE_S + 1).level == WARN
     st = _rec(write_errors=2, last_write_error="/mfd/state: OSError: disk full")
     assert st.level == ERROR and "disk full" in st.message
+    # inactive: nothing is written, so silence is no warning
+    st = _rec(active=False, idle_s=RECORDER_IDLE_S + 1, ignored_inactive=4)
+    assert (st.level, st.message) == (OK, "inactive, writing nothing (5 messages written)")
+    assert st.values["ignored_inactive"] == "4"
 
 
 def test_values_read_back_exactly_and_the_message_round_trips():

@@ -57,7 +57,10 @@ def _nodes(actions):
     return {a.kwargs["name"]: a.kwargs for a in actions if type(a).__name__ == "Node"}
 
 
-def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
+MANAGED = {"autostart": False}
+
+
+def test_launch_starts_the_three_nodes_managed_and_ends_with_the_simulator(monkeypatch):
     declared, actions = _actions(monkeypatch, params_file="/p.yaml", bag_path="/bags/run1")
     assert declared == {"params_file": "", "record": "true", "bag_path": "", "foxglove": "false",
                         "foxglove_port": "8765"}
@@ -66,12 +69,16 @@ def test_launch_starts_the_three_nodes_and_ends_with_the_simulator(monkeypatch):
         "recorder": ("mfd_bags", "recorder"),
         "coordinator": ("mfd_coordinator", "coordinator"),
         "simulator": ("mfd_sim", "simulator"),
+        "lifecycle_manager": ("mfd_bringup", "lifecycle_manager"),
     }
     # the coordinator sends its first command only once the simulator and the recorder have matched it
-    assert nodes["coordinator"]["parameters"] == ["/p.yaml", {"min_command_subscribers": 2}]
+    assert nodes["coordinator"]["parameters"] == ["/p.yaml", {"min_command_subscribers": 2}, MANAGED]
     assert nodes["simulator"]["parameters"] == ["/p.yaml", {"min_state_subscribers": 2, "min_forecast_subscribers": 2,
-                                                            "min_metrics_subscribers": 1, "min_command_listeners": 1}]
-    assert nodes["recorder"]["parameters"] == ["/p.yaml", {"bag_path": "/bags/run1"}]
+                                                            "min_metrics_subscribers": 1, "min_command_listeners": 1},
+                                                MANAGED]
+    assert nodes["recorder"]["parameters"] == ["/p.yaml", {"bag_path": "/bags/run1"}, MANAGED]
+    # the manager brings them up recorder first, so that the bag has step 0
+    assert nodes["lifecycle_manager"]["parameters"] == [{"node_names": ["recorder", "coordinator", "simulator"]}]
     (handler,) = [a for a in actions if type(a).__name__ == "RegisterEventHandler"]
     on_exit = handler.args[0].kwargs
     assert on_exit["target_action"].kwargs["name"] == "simulator"
@@ -83,16 +90,17 @@ def test_launch_with_the_live_view_waits_for_it_too(monkeypatch, record):
     _, actions = _actions(monkeypatch, params_file="/p.yaml", record=record, foxglove="true", foxglove_port="9001")
     nodes = _nodes(actions)
     r = 1 if record == "true" else 0
-    assert set(nodes) == {"coordinator", "simulator", "foxglove_view"} | ({"recorder"} if r else set())
+    assert set(nodes) == {"coordinator", "simulator", "foxglove_view", "lifecycle_manager"} | (
+        {"recorder"} if r else set())
     assert (nodes["foxglove_view"]["package"], nodes["foxglove_view"]["executable"]) == ("mfd_foxglove",
                                                                                          "foxglove_view")
     assert nodes["foxglove_view"]["parameters"] == ["/p.yaml", {"port": 9001}]
     # the view is one more subscriber on every topic, as the recorder is: nothing goes out before it listens
-    assert nodes["coordinator"]["parameters"] == ["/p.yaml", {"min_command_subscribers": 2 + r}]
+    assert nodes["coordinator"]["parameters"] == ["/p.yaml", {"min_command_subscribers": 2 + r}, MANAGED]
     assert nodes["simulator"]["parameters"] == ["/p.yaml", {"min_state_subscribers": 2 + r,
                                                             "min_forecast_subscribers": 2 + r,
                                                             "min_metrics_subscribers": 1 + r,
-                                                            "min_command_listeners": 1 + r}]
+                                                            "min_command_listeners": 1 + r}, MANAGED]
 
 
 def test_the_params_file_defaults_to_the_installed_one(monkeypatch):
@@ -108,10 +116,11 @@ def test_the_params_file_defaults_to_the_installed_one(monkeypatch):
 def test_launch_without_recorder_or_params_file(monkeypatch, record):
     _, actions = _actions(monkeypatch, record=record)
     nodes = _nodes(actions)
-    assert set(nodes) == {"coordinator", "simulator"}
-    assert nodes["coordinator"]["parameters"] == [{"min_command_subscribers": 1}]
+    assert set(nodes) == {"coordinator", "simulator", "lifecycle_manager"}
+    assert nodes["coordinator"]["parameters"] == [{"min_command_subscribers": 1}, MANAGED]
     assert nodes["simulator"]["parameters"] == [{"min_state_subscribers": 1, "min_forecast_subscribers": 1,
-                                                  "min_metrics_subscribers": 0, "min_command_listeners": 0}]
+                                                  "min_metrics_subscribers": 0, "min_command_listeners": 0}, MANAGED]
+    assert nodes["lifecycle_manager"]["parameters"] == [{"node_names": ["coordinator", "simulator"]}]
 
 
 def test_installed_as_data():

@@ -1,14 +1,18 @@
-"""The coordinator as a managed node: the standard lifecycle services, in one process, through real topics."""
+"""The managed nodes and their lifecycle manager: the standard lifecycle services, in one process, through real
+topics."""
 
 import pytest
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from std_msgs.msg import String
 
+from mfd_bags.recorder_node import RecorderNode
+from mfd_bags.storage import read_bag
+from mfd_bringup.lifecycle_manager import LifecycleManager
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
 from mfd_model.messages import dims_of
 from mfd_model.network import load_network
-from mfd_msgs_py import COMMAND_TOPIC, decode_command, from_ros, qos_profile
+from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC, command_gate, decode_command, from_ros, qos_profile, start_gate
 from mfd_sim.simulator_node import SimulatorNode
 
 pytestmark = pytest.mark.ros
@@ -89,3 +93,99 @@ def test_a_bad_network_file_fails_configure_and_the_node_stays_unconfigured(ros,
     # with autostart the same file ends the node at once, as a plain node's bad file does
     with pytest.raises(ValueError, match="regions"):
         CoordinatorNode(context=ros.context, network_config=str(bad))
+
+
+def test_an_inactive_simulator_holds_its_state_and_goes_on_when_activated(ros):
+    sim = ros.add(SimulatorNode(context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False, log_every=0,
+                                autostart=False))
+    manager = Manager(ros, "simulator")
+    assert manager.state() == "unconfigured" and sim.session is None
+    states = []
+    listener = ros.node("listener")
+    listener.create_subscription(String, STATE_TOPIC, lambda m: states.append(m.data), qos_profile(STATE_TOPIC))
+    ros.add(CoordinatorNode(context=ros.context, horizon=H))
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == "inactive" and sim.session.step == 0
+    ros.spin_for(0.5)
+    assert states == [] and sim.session.step == 0  # configured, not started: nothing published, nothing stepped
+
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert ros.spin_until(lambda: sim.session.step >= 3, LIMIT_S)
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    held, published = sim.session.step, len(states)
+    ros.spin_for(1.0)  # the coordinator's answer to the last state arrives, and is kept for later
+    assert sim.session.step == held and len(states) == published
+    assert sim.status().message.startswith("inactive, holding its state")
+
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert ros.spin_until(lambda: sim.session.done, LIMIT_S)
+    # every step ran on a fresh command: the pause cost the run nothing
+    assert sim.session.step == N and dict(sim.session.sources) == {"fresh": N}
+    assert sim.session.records[-1].conservation_rel_error < 1e-9
+
+
+def test_the_recorder_writes_only_while_active_and_cleanup_finalises_its_bag(ros, tmp_path):
+    rec = ros.add(RecorderNode(context=ros.context, bag_path=str(tmp_path / "bag"), foxglove=False,
+                               autostart=False))
+    manager = Manager(ros, "recorder")
+    assert not (tmp_path / "bag").exists()
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert (tmp_path / "bag").is_dir()  # configure opened the bag
+    talker = ros.node("talker")
+    pub = talker.create_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
+    assert ros.spin_until(lambda: pub.get_subscription_count() >= 1, LIMIT_S)
+    pub.publish(String(data="while inactive"))
+    assert ros.spin_until(lambda: rec.ignored_inactive == 1, LIMIT_S)
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    for i in range(3):
+        pub.publish(String(data=f"active {i}"))
+    assert ros.spin_until(lambda: rec.written.get(COMMAND_TOPIC, 0) == 3, LIMIT_S)
+    assert rec.status().values["ignored_inactive"] == "1"
+
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    pub.publish(String(data="inactive again"))
+    assert ros.spin_until(lambda: rec.ignored_inactive == 2, LIMIT_S)
+    assert manager.transition(Transition.TRANSITION_CLEANUP)
+    assert manager.state() == "unconfigured" and rec.bag is None
+    recorded = [m.text for m in read_bag(tmp_path / "bag", {COMMAND_TOPIC}).messages]
+    assert recorded == ["active 0", "active 1", "active 2"]
+    # configured again it opens a new bag; the old path is refused, with the reason
+    assert not manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == "unconfigured"
+
+
+def test_the_lifecycle_manager_brings_the_suite_up_in_order_and_the_run_is_complete(ros, tmp_path):
+    rec = ros.add(RecorderNode(context=ros.context, bag_path=str(tmp_path / "bag"), foxglove=False,
+                               autostart=False))
+    coord = ros.add(CoordinatorNode(context=ros.context, horizon=H, autostart=False, **command_gate(True)))
+    sim = ros.add(SimulatorNode(context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False, log_every=0,
+                                autostart=False, **start_gate(True)))
+    manager = ros.add(LifecycleManager(context=ros.context))
+    order = []  # the order in which the nodes became active, seen between any two callbacks
+
+    def watch() -> bool:
+        order.extend(n.get_name() for n in (rec, coord, sim) if n.active and n.get_name() not in order)
+        return manager.finished
+
+    assert ros.spin_until(watch, LIMIT_S, step_s=0.005)
+    assert manager.exit_code == 0 and manager.brought_up == order == ["recorder", "coordinator", "simulator"]
+    assert all(n.lifecycle_state == "active" for n in (rec, coord, sim))
+    assert ros.spin_until(lambda: sim.session.done, LIMIT_S)
+    assert dict(sim.session.sources) == {"fresh": N}
+    ros.spin_for(0.3)
+    rec.close()
+    assert rec.complete  # every step's state, forecast and metrics is in the bag
+
+
+def test_the_lifecycle_manager_names_the_node_it_cannot_bring_up(ros, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("regions: 3\n")
+    ros.add(CoordinatorNode(context=ros.context, network_config=str(bad), autostart=False))
+    manager = ros.add(LifecycleManager(context=ros.context, node_names=["coordinator", "simulator"]))
+    assert ros.spin_until(lambda: manager.finished, LIMIT_S)
+    assert manager.exit_code == 1 and manager.brought_up == []
+    assert manager.failure == "coordinator: configure failed (the node's log says why)"
+    # a node that never comes: its name and the wait
+    missing = ros.add(LifecycleManager(context=ros.context, node_names=["nobody"], service_timeout_s=0.5))
+    assert ros.spin_until(lambda: missing.finished, LIMIT_S)
+    assert missing.exit_code == 1 and missing.failure.startswith("nobody: no lifecycle services after 0.5 s")

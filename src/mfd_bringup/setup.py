@@ -30,6 +30,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mfd-suite = mfd_bringup.suite:main",
+            "lifecycle_manager = mfd_bringup.lifecycle_manager:main",
         ],
     },
 )

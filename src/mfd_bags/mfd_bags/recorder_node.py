@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from rclpy.node import Node
+from rclpy.lifecycle import TransitionCallbackReturn
 from rosbags.rosbag2 import WriterError
 from std_msgs.msg import String
 
@@ -34,7 +34,8 @@ from mfd_foxglove.sdk import ViewFile
 from mfd_model.network import load_network
 from mfd_msgs_py import TOPIC_QOS, qos_profile
 from mfd_msgs_py.diagnostics import DEFAULT_PERIOD_S, DiagnosticsPublisher, recorder_status
-from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
+from mfd_msgs_py.managed import AUTOSTART, ManagedNode
+from mfd_msgs_py.ros_node import Param, run_node
 
 PROG = "recorder"
 DESCRIPTION = "Records the suite's topics (std_msgs/String JSON) into a rosbag2 bag with MCAP storage."
@@ -46,15 +47,40 @@ PARAMS = (
           "and the diagnostics' hardware_id; empty: the packaged Manhattan grid"),
     Param("diagnostics_period_s", DEFAULT_PERIOD_S, "publish the node's status on /diagnostics every this many "
           "seconds; 0: never", minimum=0),
+    AUTOSTART,
 )
 
 
-class RecorderNode(Node):
+class RecorderNode(ManagedNode):
+    """Writes every message of `topics` into a new bag; a managed node.
+
+    configure opens the bag (refusing an existing path) and subscribes;
+    activate starts writing (a message that arrives while the node is
+    inactive is counted in ``ignored_inactive``, not written); cleanup and
+    shutdown finalise the bag, as `close()` does.  Configured again, it opens
+    a new bag, so `bag_path` must then name a new directory.
+    """
+
     def __init__(self, context=None, **params):
-        super().__init__("recorder", context=context, parameter_overrides=overrides(PARAMS, params))
-        p = self.p = declare_params(self, PARAMS)
+        super().__init__("recorder", PARAMS, context, params)
         self.complete = True  # after close(): whether the bag holds every step it should
         self.exit_code = 0
+        self.bag = self.view = self.diagnostics = None
+        self.written: dict = {}
+        self.view_refused = self.dropped = self.ignored_inactive = self.write_errors = 0
+        self.last_write_error = ""
+        self._subs = []
+        self.start()
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self._open()
+        except ValueError as err:  # ParamError-like reasons and ConfigError, each naming the parameter
+            return self.configure_failed(err)
+        return TransitionCallbackReturn.SUCCESS
+
+    def _open(self) -> None:
+        p = self.p
         path = p.bag_path or time.strftime("mfd_bag_%Y%m%d_%H%M%S")
         unknown = [t for t in p.topics if t not in TOPIC_QOS]
         if unknown:
@@ -64,39 +90,50 @@ class RecorderNode(Node):
         if not p.topics:
             raise ValueError("parameter 'topics': empty, nothing to record")
         net = load_network(p.network_config or None)  # a bad file fails before the bag
-        self.view = None
         try:
-            self.bag = BagWriter(path)  # refuses an existing path, before anything subscribes
+            bag = BagWriter(path)  # refuses an existing path, before anything subscribes
         except WriterError as err:
             raise ValueError(f"parameter 'bag_path': {err}") from None
         except OSError as err:  # e.g. a parent directory that does not exist or is not writable
             raise ValueError(f"parameter 'bag_path': cannot create {path!r}: {err.strerror or err}") from None
-        self.path = Path(path)
-        self.written = self.bag.counts  # the writer's own counts, which outlive its closing
-        self.view_refused = 0
-        self.dropped = 0  # arrived after the bag was closed
-        self.write_errors = 0
-        self.last_write_error = ""
-        self._last_write: float | None = None  # monotonic time of the last message written
         if p.foxglove:
             try:
                 self.view = ViewFile(Path(path) / VIEW_FILE, net)
             except Exception as err:  # noqa: BLE001 -- the SDK's own errors; the bag just made must not be left open
-                self.bag.close()
+                bag.close()
                 raise ValueError(f"parameter 'foxglove': cannot write {Path(path) / VIEW_FILE}: {err}") from None
-        for topic in p.topics:
+        self.bag, self.path = bag, Path(path)
+        self.written = self.bag.counts  # the writer's own counts, which outlive its closing
+        self.complete, self.exit_code = True, 0
+        self._last_write: float | None = None  # monotonic time of the last message written
+        self._subs = [
             self.create_subscription(
                 String, topic, lambda raw, info, t=topic: self._on_message(t, raw, info),
                 qos_profile(topic, "recorder"),
                 raw=True,
             )
+            for topic in p.topics
+        ]
         self.diagnostics = DiagnosticsPublisher(self, f"mfd_bags: {self.get_name()}", net.name, self.status,
                                                 p.diagnostics_period_s)
         self.get_logger().info(f"recording {', '.join(p.topics)} into {Path(path).resolve()}")
 
+    def release(self) -> None:
+        """Undo configure: finalise the bag, drop the subscriptions and the diagnostics."""
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if self.diagnostics is not None:
+            self.diagnostics.close()
+            self.diagnostics = None
+        self.close()
+
     def _on_message(self, topic: str, raw: bytes, info) -> None:
         if self.bag is None:
             self.dropped += 1
+            return
+        if not self.active:
+            self.ignored_inactive += 1
             return
         stamp = info.get("received_timestamp") if isinstance(info, dict) else None
         stamp = stamp or self.get_clock().now().nanoseconds
@@ -152,6 +189,8 @@ class RecorderNode(Node):
             "last_write_error": self.last_write_error,
             "bag_bytes": sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file()),
             "idle_s": None if self._last_write is None else time.monotonic() - self._last_write,
+            "ignored_inactive": self.ignored_inactive,
+            "active": self.active,
         })
 
     def _check(self, path) -> bool:

@@ -6,7 +6,9 @@
 `params_file` defaults to the installed share/mfd_bringup/config/suite.params.yaml
 (the default case), as nav2_bringup does with its parameters.
 
-The run ends when the simulator does (its exit_on_done), which shuts the
+The simulator, the coordinator and the recorder are managed nodes started
+with autostart:=false; `lifecycle_manager` configures and activates them in
+order, the recorder first, and ends.  The run ends when the simulator does (its exit_on_done), which shuts the
 launch down; launch then sends SIGINT to the others and the recorder
 finalises its bag.  With foxglove:=true the live view (`foxglove_view`)
 serves the run to Foxglove on foxglove_port, and the simulator and the
@@ -38,13 +40,16 @@ def _nodes(context):
     files = [params_file] if params_file else []
     monitors = 1 if foxglove else 0
     # later entries win: the simulator must wait for the recorder (and the view) too, or they miss step 0
-    sim_overrides = start_gate(record, monitors)
+    managed = {"autostart": False}  # the lifecycle manager brings them up, in order
     simulator = Node(package="mfd_sim", executable="simulator", name="simulator",
-                     parameters=files + [sim_overrides], output="screen")
+                     parameters=files + [start_gate(record, monitors), managed], output="screen")
+    order = (["recorder"] if record else []) + ["coordinator", "simulator"]
     actions = [
         Node(package="mfd_coordinator", executable="coordinator", name="coordinator",
-             parameters=files + [command_gate(record, monitors)], output="screen"),
+             parameters=files + [command_gate(record, monitors), managed], output="screen"),
         simulator,
+        Node(package="mfd_bringup", executable="lifecycle_manager", name="lifecycle_manager",
+             parameters=[{"node_names": order}], output="screen"),
         RegisterEventHandler(OnProcessExit(target_action=simulator,
                                            on_exit=[EmitEvent(event=Shutdown(reason="simulation over"))])),
     ]
@@ -54,7 +59,8 @@ def _nodes(context):
                                parameters=files + [{"port": port}], output="screen"))
     if record:
         actions.insert(0, Node(package="mfd_bags", executable="recorder", name="recorder",
-                               parameters=files + ([{"bag_path": bag_path}] if bag_path else []), output="screen"))
+                               parameters=files + ([{"bag_path": bag_path}] if bag_path else []) + [managed],
+                               output="screen"))
     return actions
 
 

@@ -2,7 +2,9 @@
 
 The pip user's counterpart of the launch file.  Discovery stays on this
 machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless the caller set it);
-the simulator runs in lock-step and waits for the coordinator and the
+the three nodes are managed, and a fifth process, the lifecycle manager,
+configures and activates them in order (recorder, coordinator, simulator)
+and ends; the simulator runs in lock-step and waits for the coordinator and the
 recorder to match before step 0, so the recorded run is the ROS-free closed
 loop's, step for step.  With --foxglove a fourth process serves the run live
 to Foxglove (`foxglove_view`), and the simulator waits for it too.  When the
@@ -98,7 +100,8 @@ def _file_param(path: str | None, node: str, name: str):
 
 
 NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.ros.coordinator_node", "mfd_bags.recorder_node",
-                "mfd_foxglove.view_node")
+                "mfd_foxglove.view_node", "mfd_bringup.lifecycle_manager")
+MANAGER = "lifecycle_manager"
 
 
 def check_children(children: dict, params_file: str | None) -> None:
@@ -180,6 +183,11 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         children["foxglove_view"] = ("mfd_foxglove.view_node", view)
     children["coordinator"] = ("mfd_coordinator.ros.coordinator_node", coord)
     children["simulator"] = ("mfd_sim.simulator_node", sim)
+    # the managed nodes wait for the lifecycle manager, which brings them up recorder first
+    managed = [name for name in children if name != "foxglove_view"]
+    for name in managed:
+        children[name][1]["autostart"] = False
+    children[MANAGER] = ("mfd_bringup.lifecycle_manager", {"node_names": managed})
     return children
 
 
@@ -281,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
             children[name] = Child(name, _node_argv(module, args.params_file, params), env, quiet=args.quiet)
         deadline = time.monotonic() + args.timeout if args.timeout > 0 else None
         ended = wait_any(list(children.values()), stop, deadline)
+        if ended is not None and ended.name == MANAGER and ended.returncode == 0:  # all up: the run goes on
+            ended = wait_any([c for c in children.values() if c.name != MANAGER], stop, deadline)
         if ended is not None and ended.name != "simulator":
             print(f"[suite] {ended.name} ended early (exit code {ended.returncode}):", file=sys.stderr)
             print("\n".join(ended.lines[-20:]), file=sys.stderr)
@@ -289,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[suite] stopping after --timeout {args.timeout:g} s", file=sys.stderr)
             code = 1
     finally:
+        if MANAGER in children:
+            children[MANAGER].stop()
         # order matters: nothing new after the simulator, and the recorder stops last
         sim = children.get("simulator")
         if sim is not None:

@@ -134,7 +134,8 @@ def simulator_status(c: Mapping) -> Status:
     source), ``waiting_for_command`` (lock-step), ``waited_s`` (for this
     step's command so far), ``lockstep_timeouts``,
     ``commands_rejected``, ``conservation_rel_error`` (of the last StepRecord,
-    None before the first), ``done``.
+    None before the first), ``done``, and ``active`` (the lifecycle state;
+    absent: active).
     """
     source, err = c["last_source"], c["conservation_rel_error"]
     errors, warnings = [], []
@@ -145,7 +146,9 @@ def simulator_status(c: Mapping) -> Status:
     if err is not None and not err <= CONSERVATION_TOL:  # NaN is an error too
         errors.append(f"conservation error {err:.3g} > {CONSERVATION_TOL:g}")
     sources = c["sources"]
+    active = bool(c.get("active", True))
     values = {
+        "active": active,
         "step": c["step"],
         "last_command_source": source,
         **{f"commands_{s}": sources.get(s, 0) for s in ("fresh", "held", "default")},
@@ -157,6 +160,8 @@ def simulator_status(c: Mapping) -> Status:
         "done": c["done"],
     }
     fine = "run over" if c["done"] else f"step {c['step']}" if source is not None else "waiting for step 0"
+    if not active and not c["done"]:
+        fine = f"inactive, holding its state ({fine})"
     return _status(errors, warnings, fine, values)
 
 
@@ -166,26 +171,33 @@ def recorder_status(c: Mapping) -> Status:
     Keys: ``written`` (messages per topic), ``dropped`` (arrived after the bag
     was closed), ``refused_by_view`` (recorded, not shown in foxglove.mcap),
     ``write_errors``, ``last_write_error``, ``bag_bytes``, ``idle_s``
-    (seconds since the last write, None before the first).
+    (seconds since the last write, None before the first), ``ignored_inactive``
+    (arrived while the node was inactive, not written) and ``active`` (the
+    lifecycle state; absent: active).
     """
     written, idle = c["written"], c["idle_s"]
     errors, warnings = [], []
     if c["write_errors"]:
         errors.append(f"{c['write_errors']} writes failed, last: {c['last_write_error']}")
-    if idle is not None and idle > RECORDER_IDLE_S:
+    active = bool(c.get("active", True))
+    if active and idle is not None and idle > RECORDER_IDLE_S:
         warnings.append(f"nothing written for {idle:.0f} s (> {RECORDER_IDLE_S:g} s)")
     total = sum(written.values())
     values = {
+        "active": active,
         **{f"written {t}": n for t, n in sorted(written.items())},
         "written_total": total,
         "dropped": c["dropped"],
+        "ignored_inactive": c.get("ignored_inactive", 0),
         "refused_by_view": c["refused_by_view"],
         "write_errors": c["write_errors"],
         "bag_bytes": c["bag_bytes"],
         "idle_s": idle,
     }
-    return _status(errors, warnings, f"{total} messages written" if idle is not None else "waiting for messages",
-                   values)
+    fine = f"{total} messages written" if idle is not None else "waiting for messages"
+    if not active:
+        fine = f"inactive, writing nothing ({fine})"
+    return _status(errors, warnings, fine, values)
 
 
 class DiagnosticsPublisher:

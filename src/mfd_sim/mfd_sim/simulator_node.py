@@ -24,13 +24,14 @@ import time
 from pathlib import Path
 
 from rclpy.duration import Duration
-from rclpy.node import Node
+from rclpy.lifecycle import TransitionCallbackReturn
 from std_msgs.msg import String
 
 from mfd_model.network import load_network
 from mfd_msgs_py import COMMAND_TOPIC, FORECAST_TOPIC, METRICS_TOPIC, STATE_TOPIC, from_ros, qos_profile, to_ros
 from mfd_msgs_py.diagnostics import DEFAULT_PERIOD_S, DiagnosticsPublisher, simulator_status
-from mfd_msgs_py.ros_node import Param, declare_params, overrides, run_node
+from mfd_msgs_py.managed import AUTOSTART, ManagedNode
+from mfd_msgs_py.ros_node import Param, run_node
 from mfd_sim.session import SimSession
 from mfd_sim.sumo.metering import METERING
 
@@ -79,13 +80,14 @@ PARAMS = (
     Param("log_every", 10, "log progress every this many steps; 0: never", minimum=0),
     Param("diagnostics_period_s", DEFAULT_PERIOD_S, "publish the node's status on /diagnostics every this many "
           "seconds; 0: never", minimum=0),
+    AUTOSTART,
 )
 
 POLL_S = 0.02  # lock-step poll period: the timeout and start-up checks only
 FINAL_ACK_S = 10.0  # at the end: longest wait for the subscribers to acknowledge the last messages
 
 
-class SimulatorNode(Node):
+class SimulatorNode(ManagedNode):
     """The plant as a ROS node: publishes each step's forecast and state, applies the commands it receives.
 
     `params` override the ROS parameters (`PARAMS`; `--help` lists them), as
@@ -97,26 +99,38 @@ class SimulatorNode(Node):
     """
 
     def __init__(self, context=None, **params):
-        super().__init__("simulator", context=context, parameter_overrides=overrides(PARAMS, params))
-        self.p = p = declare_params(self, PARAMS)
-        net = load_network(p.network_config or None)
-        scenario = net.scenario(p.scenario or None)
-        self.plant = self._sumo_plant(net, scenario) if p.plant == "sumo" else None
-        self.session = SimSession(
-            net, scenario, p.max_steps, p.forecast_steps, p.seed, plant=self.plant,
-            replication=p.replication,
-        )
+        super().__init__("simulator", PARAMS, context, params)
+        self.session = self.plant = self.diagnostics = None
         self.finished = False
         self.exit_code = 0
         self.timeouts = 0
         self.rejected = 0
         self._phase = "starting"  # -> "waiting" (for a step's command) -> "done"
+        self._poll = None
+        self.start()
+
+    # -- lifecycle ----------------------------------------------------------------------
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        p = self.p
+        try:
+            net = load_network(p.network_config or None)
+            scenario = net.scenario(p.scenario or None)
+            self.plant = self._sumo_plant(net, scenario) if p.plant == "sumo" else None
+        except ValueError as err:  # ConfigError: the file, the scenario or the SUMO scenario
+            return self.configure_failed(err)
+        self.session = SimSession(
+            net, scenario, p.max_steps, p.forecast_steps, p.seed, plant=self.plant,
+            replication=p.replication,
+        )
+        self.finished = False
+        self.timeouts = self.rejected = 0
+        self._phase = "starting"
         self._started_at = time.monotonic()
         self._deadline = 0.0
         self._inputs_at = 0.0  # when the state waited on went out
-        self._pub = {t: self.create_publisher(String, t, qos_profile(t, "publisher"))
+        self._pub = {t: self.create_lifecycle_publisher(String, t, qos_profile(t, "publisher"))
                      for t in (STATE_TOPIC, FORECAST_TOPIC, METRICS_TOPIC)}
-        self.create_subscription(String, COMMAND_TOPIC, self._on_command, qos_profile(COMMAND_TOPIC))
+        self._sub = self.create_subscription(String, COMMAND_TOPIC, self._on_command, qos_profile(COMMAND_TOPIC))
         self._poll = self.create_timer(POLL_S, self._on_poll)
         self.diagnostics = DiagnosticsPublisher(self, f"mfd_sim: {self.get_name()}", net.name, self.status,
                                                 p.diagnostics_period_s)
@@ -132,6 +146,30 @@ class SimulatorNode(Node):
             self.get_logger().warning(
                 f"plant {p.plant}: the scenario's {', '.join(self.session.ignored_sources)} not applied (they change "
                 "the MFD plant; this plant is the world itself)")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        result = super().on_activate(state)
+        if self._phase == "starting":  # the wait for the subscribers counts from now
+            self._started_at = time.monotonic()
+        elif self._phase == "waiting":  # resumed: the state waited on again, for whoever missed it
+            self._publish_inputs()
+        return result
+
+    def release(self) -> None:
+        """Undo configure: close the plant, drop the timer, publishers, subscription and session."""
+        if self.session is None:
+            return
+        if self.plant is not None:
+            self.plant.close()
+        if self._poll is not None:
+            self.destroy_timer(self._poll)
+        self.destroy_subscription(self._sub)
+        for pub in self._pub.values():
+            self.destroy_lifecycle_publisher(pub)
+        if self.diagnostics is not None:
+            self.diagnostics.close()
+        self.session = self.plant = self.diagnostics = self._poll = None
 
     def _sumo_plant(self, net, scenario):
         from mfd_sim.sumo.bridge import SumoPlant
@@ -145,7 +183,7 @@ class SimulatorNode(Node):
         return SumoPlant(scn, seed=p.seed, metering=p.sumo_metering)
 
     def destroy_node(self):
-        if getattr(self, "plant", None) is not None:
+        if self.plant is not None:
             self.plant.close()
         return super().destroy_node()
 
@@ -160,7 +198,7 @@ class SimulatorNode(Node):
         )
 
     def _start(self) -> None:
-        if self.p.mode == "timer":
+        if self.p.mode == "timer":  # the poll timer gives way to the step timer
             self.destroy_timer(self._poll)
             period = self.session.net.sampling_time_s / self.p.real_time_factor
             self._poll = self.create_timer(period, self._advance)
@@ -185,6 +223,8 @@ class SimulatorNode(Node):
 
     # -- callbacks ------------------------------------------------------------------
     def _on_poll(self) -> None:
+        if not self.active:  # an inactive simulator holds its state: no start, no step, no timeout
+            return
         now = time.monotonic()
         if self._phase == "starting":
             waited = now - self._started_at
@@ -213,7 +253,7 @@ class SimulatorNode(Node):
             self.get_logger().error(f"command rejected: unexpected {type(err).__name__} while checking it")
             return
         self.get_logger().debug(f"command for steps {cmd.valid_from_step}..{cmd.valid_until_step}: {cmd.status}")
-        if self.p.mode == "lockstep" and self._phase == "waiting" and self.session.has_fresh_command():
+        if self.active and self.p.mode == "lockstep" and self._phase == "waiting" and self.session.has_fresh_command():
             self._advance()
 
     # -- stepping -------------------------------------------------------------------
@@ -225,7 +265,7 @@ class SimulatorNode(Node):
         self._deadline = self._inputs_at + self.p.lockstep_timeout_s
 
     def _advance(self) -> None:
-        if self._phase != "waiting":
+        if self._phase != "waiting" or not self.active:
             return
         s = self.session
         try:
@@ -253,6 +293,7 @@ class SimulatorNode(Node):
     def _finish(self) -> None:
         self._phase = "done"
         self.destroy_timer(self._poll)
+        self._poll = None
         s = self.session
         self._publish_inputs()  # the end state (and a forecast from it), for recorders
         # the process may end right after this: first every matched subscriber must have it
@@ -289,6 +330,7 @@ class SimulatorNode(Node):
             "commands_rejected": self.rejected,
             "conservation_rel_error": s.records[-1].conservation_rel_error if s.records else None,
             "done": self._phase == "done",
+            "active": self.active,
         })
 
     def results(self) -> dict:

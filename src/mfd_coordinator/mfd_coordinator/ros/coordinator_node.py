@@ -20,7 +20,7 @@ from __future__ import annotations
 import sys
 import time
 
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.lifecycle import TransitionCallbackReturn
 from std_msgs.msg import String
 
 from mfd_coordinator.config import from_params, node_params
@@ -38,7 +38,8 @@ from mfd_msgs_py import (
     to_ros,
 )
 from mfd_msgs_py.diagnostics import DEFAULT_PERIOD_S, DiagnosticsPublisher, coordinator_status
-from mfd_msgs_py.ros_node import Param, ParamError, declare_params, overrides, run_node
+from mfd_msgs_py.managed import AUTOSTART, ManagedNode
+from mfd_msgs_py.ros_node import Param, ParamError, run_node
 
 PROG = "coordinator"
 DESCRIPTION = (
@@ -58,15 +59,14 @@ PARAMS = (
           minimum=0),
     Param("diagnostics_period_s", DEFAULT_PERIOD_S, "publish the node's status on /diagnostics every this many "
           "seconds; 0: never", minimum=0),
-    Param("autostart", True, "configure and activate at start; false: wait for the lifecycle transitions (a "
-          "lifecycle manager)"),
+    AUTOSTART,
 )
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 MATCH_POLL_S = 0.02
 
 
-class CoordinatorNode(LifecycleNode):
+class CoordinatorNode(ManagedNode):
     """The coordinator as a ROS node: answers every state on /mfd/state with a command on /mfd/command.
 
     `params` override the ROS parameters (`PARAMS`).  The solve runs on a
@@ -78,44 +78,13 @@ class CoordinatorNode(LifecycleNode):
     """
 
     def __init__(self, context=None, **params):
-        super().__init__("coordinator", context=context, parameter_overrides=overrides(PARAMS, params))
-        self.p = declare_params(self, PARAMS)
+        super().__init__("coordinator", PARAMS, context, params)
         self.service = None
-        self.active = False
         self.rejected = 0
         self.ignored_inactive = 0  # states and forecasts sent while the node was not active
         self.dropped_at_shutdown = 0  # answers solved while the node was shut down
         self.diagnostics = None
-        self._configure_error: Exception | None = None
-        self._service_change_state.callback = self._refusing(self._service_change_state.callback)
-        self._starting = self.p.autostart
-        if self.p.autostart:
-            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                raise self._configure_error or ParamError("configure failed")
-            self.trigger_activate()
-        self._starting = False
-
-    # -- lifecycle ----------------------------------------------------------------------
-
-    def _refusing(self, change_state):
-        """The change_state service, answering "not done" for a transition that does not apply.
-
-        rclpy's own raises out of the executor there (rcl: "Transition is not
-        registered"), which would end the node on one bad request.
-        """
-        from rclpy._rclpy_pybind11 import RCLError
-
-        def guarded(request, response):
-            try:
-                return change_state(request, response)
-            except RCLError:
-                label = request.transition.label or f"id {request.transition.id}"
-                self.get_logger().warning(f"transition {label} refused: it does not apply in state "
-                                          f"{self._state_machine.current_state[1]!r}")
-                response.success = False
-                return response
-
-        return guarded
+        self.start()
 
     def on_configure(self, state) -> TransitionCallbackReturn:
         p = self.p
@@ -126,10 +95,7 @@ class CoordinatorNode(LifecycleNode):
             except ValueError as err:  # settings each valid alone that do not go together
                 raise ParamError(f"parameters: {err}") from None
         except ValueError as err:  # ParamError, ConfigError
-            self._configure_error = err
-            if not self._starting:  # at autostart it is raised, and the process says it in one line
-                self.get_logger().error(f"configure: {err}")
-            return TransitionCallbackReturn.FAILURE
+            return self.configure_failed(err)
         # latched: a recorder that joins later still gets the settings its bag is re-run with
         self._config_pub = self.create_publisher(String, COORDINATOR_CONFIG_TOPIC,
                                                  qos_profile(COORDINATOR_CONFIG_TOPIC, "publisher"))
@@ -151,24 +117,7 @@ class CoordinatorNode(LifecycleNode):
         )
         return TransitionCallbackReturn.SUCCESS
 
-    def on_activate(self, state) -> TransitionCallbackReturn:
-        self.active = True
-        return super().on_activate(state)
-
-    def on_deactivate(self, state) -> TransitionCallbackReturn:
-        self.active = False
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state) -> TransitionCallbackReturn:
-        self._release()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state) -> TransitionCallbackReturn:
-        self.active = False
-        self._release()
-        return TransitionCallbackReturn.SUCCESS
-
-    def _release(self) -> None:
+    def release(self) -> None:
         """Undo configure: stop the solver, drop the subscriptions, publishers and LP."""
         if self.service is None:
             return
