@@ -26,7 +26,7 @@ from mfd_msgs_py import (
     decode_forecast,
     decode_state,
 )
-from mfd_msgs_py.ros_node import Param, ParamError, coerce, help_text
+from mfd_msgs_py.ros_node import Param, ParamError, coerce, help_text, log_at
 from mfd_sim.command_holder import CommandHolder
 from mfd_sim.session import SimSession
 from mfd_sim.world import make_world
@@ -346,3 +346,16 @@ def test_missing_steps_of_a_recording_are_named_in_one_line():
     assert missing_steps(run, 20) == {} and missing_steps(run) == {}
     del run.commands[7]  # a step that ran on a held command (timer mode): only a lock-step run needs it
     assert missing_steps(run, 20) == {"command": [7]} and missing_steps(run, 20, commands=False) == {}
+
+
+@pytest.mark.ros
+def test_one_logging_helper_logs_at_every_severity():
+    """rclpy refuses a second severity from one call site; the nodes' shared helper has one per severity."""
+    import rclpy.logging
+
+    logger = rclpy.logging.get_logger("log_at_test")
+    for level in ("info", "warning", "error", "debug", "info", "unknown"):
+        log_at(logger, level, f"at {level}")
+    with pytest.raises(ValueError, match="severity cannot be changed"):
+        for level in ("info", "warning"):
+            getattr(logger, level)(f"at {level}")  # what the nodes did before: one line, two severities

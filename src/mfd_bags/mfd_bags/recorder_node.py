@@ -32,16 +32,16 @@ from mfd_bags.evaluate import decode_run, gaps_text, missing_steps
 from mfd_bags.storage import VIEW_FILE, BagWriter, qos_from_rclpy, qos_from_spec, read_bag, string_from_cdr
 from mfd_foxglove.sdk import ViewFile
 from mfd_model.network import load_network
-from mfd_msgs_py import TOPIC_QOS, qos_profile
+from mfd_msgs_py import RECORDED_TOPICS, TOPIC_QOS, qos_profile
 from mfd_msgs_py.diagnostics import DEFAULT_PERIOD_S, DiagnosticsPublisher, recorder_status
 from mfd_msgs_py.managed import AUTOSTART, ManagedNode
-from mfd_msgs_py.ros_node import Param, run_node
+from mfd_msgs_py.ros_node import Param, log_at, run_node
 
 PROG = "recorder"
 DESCRIPTION = "Records the suite's topics (std_msgs/String JSON) into a rosbag2 bag with MCAP storage."
 PARAMS = (
     Param("bag_path", "", "bag directory to create (must not exist); empty: ./mfd_bag_<date>_<time>"),
-    Param("topics", sorted(TOPIC_QOS), "topics to record"),
+    Param("topics", list(RECORDED_TOPICS), "topics to record"),
     Param("foxglove", True, f"also write the run as Foxglove channels, {VIEW_FILE} in the bag directory"),
     Param("network_config", "", "network YAML file of the run (the simulator's), for the Foxglove channels "
           "and the diagnostics' hardware_id; empty: the packaged Manhattan grid"),
@@ -210,7 +210,7 @@ class RecorderNode(ManagedNode):
 
     def _say(self, level: str, text: str) -> None:
         if self.context.ok():
-            getattr(self.get_logger(), level)(text)
+            log_at(self.get_logger(), level, text)
         else:  # after SIGINT the context is gone, and with it the logger's /rosout publisher
             print(f"[recorder] {text}", file=sys.stderr, flush=True)
 

@@ -32,6 +32,24 @@ class ParamError(ValueError):
     """A parameter value the node cannot use; the message names the parameter."""
 
 
+def log_at(logger, level: str, text: str) -> None:
+    """Log `text` at `level` (debug / info / warning / error; anything else: info).
+
+    One call site per severity: rclpy remembers each call site's severity and
+    raises when the same line logs at another ("Logger severity cannot be
+    changed between calls"), so ``getattr(logger, level)(text)`` would end a
+    node at its second severity.
+    """
+    if level == "debug":
+        logger.debug(text)
+    elif level == "warning":
+        logger.warning(text)
+    elif level == "error":
+        logger.error(text)
+    else:
+        logger.info(text)
+
+
 def _type_name(value) -> str:
     if isinstance(value, bool):
         return "bool"
