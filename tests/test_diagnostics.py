@@ -63,7 +63,7 @@ def test_coordinator_ok_and_its_values():
     st = _coord()
     assert (st.level, st.message) == (OK, "2 steps answered")
     assert st.values == {
-        "active": "true", "last_solve_time_s": "0.2", "solve_time_p99_s": "0.2", "solves_in_window": "2",
+        "active": "true", "role": "solo", "last_solve_time_s": "0.2", "solve_time_p99_s": "0.2", "solves_in_window": "2",
         "last_status": "optimal",
         "fallbacks_in_a_row": "0", "plan_age_steps": "0", "steps_answered": "2", "states_skipped": "0",
         "messages_rejected": "0", "sampling_time_s": "60.0"}
@@ -74,6 +74,12 @@ def test_coordinator_ok_and_its_values():
     inactive = _coord(active=False)
     assert (inactive.level, inactive.message) == (OK, "inactive, answering no state (2 steps answered)")
     assert inactive.values["active"] == "false"
+    # under a lease: which of the coordinators commands, and a standby's answers are followed, not sent
+    standby = _coord(role="standby", lease_term=1, takeovers=0)
+    assert (standby.level, standby.message) == (OK, "standby (lease term 1), 2 steps followed")
+    assert (standby.values["role"], standby.values["lease_term"], standby.values["takeovers"]) == ("standby", "1", "0")
+    holder = _coord(role="active", lease_term=2, takeovers=1)
+    assert holder.message == "active (lease term 2), 2 steps answered" and holder.values["takeovers"] == "1"
 
 
 def test_coordinator_warns_on_a_slow_solve_above_half_the_sampling_time():

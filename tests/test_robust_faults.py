@@ -111,6 +111,35 @@ def test_coordinator_process_killed_and_restarted(setup):
     assert sources.count("held") >= 1 and sources.count("default") >= 1 and sources[-1] == "fresh"
 
 
+@pytest.mark.process
+def test_coordinator_process_frozen_and_continued(setup):
+    """SIGSTOP mid-run, SIGCONT 7 steps later: held while the last command lasts, then default, then it answers."""
+    rep = rb.run_coordinator_fault(setup, "coordinator-freeze", down_steps=7)
+    assert_sound(rep, SHORT_FAULT_BOUND_PCT)
+    assert rep.faults["freezes"] == 1 and rep.faults["steps_answered_twice"] == 0
+    assert rep.faults["steps_without_coordinator"] == 7
+    assert rep.sources["held"] >= 1 and rep.sources["default"] >= 1
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("scenario", ["standby-kill", "standby-freeze"])
+@pytest.mark.parametrize("repeat", [0, 1])
+def test_a_standby_takes_over_a_killed_or_frozen_primary_within_the_step(setup, scenario, repeat):
+    """Two coordinator processes share the lease; the primary is killed or frozen (and continued 7 steps later).
+
+    The simulator waits for every step's command: the standby's first command
+    must answer the step the primary left, no step runs on a held or the
+    default command, no step is answered twice (a continued primary stands
+    by), and the trajectory is the fault-free one (the standby solved every
+    state too).
+    """
+    rep = rb.run_coordinator_fault(setup, scenario, down_steps=7)
+    assert_sound(rep, 0.0)
+    assert rep.sources == {"fresh": rep.steps}
+    assert rep.faults["steps_without_coordinator"] == 0 and rep.faults["steps_answered_twice"] == 0
+    assert rep.trajectory_equals_fault_free
+
+
 @pytest.mark.parametrize("mode, count", [("time-limit", 3), ("infeasible", 3), ("exception", H + 2)])
 def test_solver_failing_for_several_steps(setup, mode, count):
     """The previous plan shifted one step while it lasts, then the default command; optimal solves after."""

@@ -93,7 +93,10 @@ def coordinator_status(c: Mapping) -> Status:
     last command's status, "no command sent" when none was), ``no_command``,
     ``fallbacks_in_a_row``, ``plan_age_steps`` (steps since the plan in force
     was solved, -1 without one), ``steps_answered``, ``states_skipped``,
-    ``messages_rejected``, and ``active`` (the lifecycle state; absent: active).
+    ``messages_rejected``, ``active`` (the lifecycle state; absent: active),
+    and ``role``: "solo" (absent: solo), or under a lease "active" (holding
+    it) or "standby", then with ``lease_term`` and ``takeovers``.  A standby's
+    answers are solved, not sent, so it reports them as steps followed.
     """
     times = list(c["solve_times"])
     last, ts, fallbacks = c["last_solve_time_s"], c["sampling_time_s"], c["fallbacks_in_a_row"]
@@ -106,12 +109,19 @@ def coordinator_status(c: Mapping) -> Status:
         warnings.append(f"{fallbacks} fallbacks in a row, last status: {c['last_status']}")
     if last is not None and last > SLOW_SOLVE_FRACTION * ts:
         warnings.append(f"last solve took {last:.3g} s > {SLOW_SOLVE_FRACTION:g} T_s ({ts:g} s)")
-    fine = f"{c['steps_answered']} steps answered" if c["steps_answered"] else "waiting for the first state"
+    role = c.get("role", "solo")
+    done = "steps followed" if role == "standby" else "steps answered"
+    fine = f"{c['steps_answered']} {done}" if c["steps_answered"] else "waiting for the first state"
+    if role != "solo":
+        fine = f"{role} (lease term {c['lease_term']}), {fine}"
     active = bool(c.get("active", True))
     if not active:
         fine = f"inactive, answering no state ({fine})"
+    lease = {"lease_term": c["lease_term"], "takeovers": c["takeovers"]} if role != "solo" else {}
     values = {
         "active": active,
+        "role": role,
+        **lease,
         "last_solve_time_s": last,
         "solve_time_p99_s": percentile(times, 99),
         "solves_in_window": len(times),

@@ -24,6 +24,8 @@ FORECAST = "mfd/forecast@1"
 COMMAND = "mfd/command@2"
 METRICS = "mfd/metrics@1"
 COORDINATOR_CONFIG = "mfd/coordinator_config@1"
+LEASE = "mfd/lease@1"
+LEASE_ROLES = ("active", "standby")
 
 
 class _Message:
@@ -143,11 +145,35 @@ class CoordinatorConfigMsg(_Message):
     config: dict = spec("object")
 
 
+@dataclass(eq=False)
+class LeaseMsg(_Message):
+    """Coordinator -> coordinators: a heartbeat saying who holds the right to command.
+
+    ``role`` "active": the sender holds the lease of ``term`` and publishes the
+    commands; "standby": it follows the states and publishes none (a holder
+    that is deactivated sends "standby" once, giving the lease up at once).
+    ``rank`` orders claims of equal term (0, a primary, before 1, a standby);
+    `mfd_coordinator.lease` is the rule.
+    """
+
+    SCHEMA: ClassVar[str] = LEASE
+    network: str = spec("network")
+    node: str = spec("text")
+    role: str = spec("text")
+    term: int = spec("int")
+    rank: int = spec("int")
+
+    @staticmethod
+    def cross_check(values: dict) -> None:
+        if values["role"] not in LEASE_ROLES:
+            raise MessageError("role", f"{values['role'][:40]!r} is not one of {', '.join(LEASE_ROLES)}")
+
+
 MESSAGE_TYPES: dict[str, type] = {
-    cls.SCHEMA: cls for cls in (StateMsg, ForecastMsg, CommandMsg, MetricsMsg, CoordinatorConfigMsg)
+    cls.SCHEMA: cls for cls in (StateMsg, ForecastMsg, CommandMsg, MetricsMsg, CoordinatorConfigMsg, LeaseMsg)
 }
 
-Message = StateMsg | ForecastMsg | CommandMsg | MetricsMsg | CoordinatorConfigMsg
+Message = StateMsg | ForecastMsg | CommandMsg | MetricsMsg | CoordinatorConfigMsg | LeaseMsg
 
 
 def encode_state(state: Any = None, dims: Dims | None = None, **fields) -> str:
@@ -176,6 +202,14 @@ def encode_coordinator_config(source: Any = None, dims: Dims | None = None, **fi
 
 def decode_coordinator_config(text: str | bytes, dims: Dims | None) -> CoordinatorConfigMsg:
     return decode_as(CoordinatorConfigMsg, text, dims)
+
+
+def encode_lease(source: Any = None, dims: Dims | None = None, **fields) -> str:
+    return encode_as(LeaseMsg, source, dims, fields)
+
+
+def decode_lease(text: str | bytes, dims: Dims | None) -> LeaseMsg:
+    return decode_as(LeaseMsg, text, dims)
 
 
 def decode_state(text: str | bytes, dims: Dims | None) -> StateMsg:

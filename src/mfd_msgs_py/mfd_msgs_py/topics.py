@@ -22,13 +22,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from .schemas import COMMAND, COORDINATOR_CONFIG, FORECAST, METRICS, STATE
+from .schemas import COMMAND, COORDINATOR_CONFIG, FORECAST, LEASE, METRICS, STATE
 
 STATE_TOPIC = "/mfd/state"
 FORECAST_TOPIC = "/mfd/forecast"
 COMMAND_TOPIC = "/mfd/command"
 METRICS_TOPIC = "/mfd/metrics"
 COORDINATOR_CONFIG_TOPIC = "/mfd/coordinator_config"
+LEASE_TOPIC = "/mfd/coordinator_lease"
 
 TOPIC_SCHEMAS = {
     STATE_TOPIC: STATE,
@@ -36,6 +37,7 @@ TOPIC_SCHEMAS = {
     COMMAND_TOPIC: COMMAND,
     METRICS_TOPIC: METRICS,
     COORDINATOR_CONFIG_TOPIC: COORDINATOR_CONFIG,
+    LEASE_TOPIC: LEASE,
 }
 """The message kind each topic carries."""
 
@@ -78,13 +80,22 @@ COORDINATOR_CONFIG_QOS = QosSpec(depth=1, durability="transient_local")
 """Transient local, depth 1: published once when the coordinator starts; a
 recorder that joins later still receives it."""
 
+LEASE_QOS = QosSpec(depth=10)
+"""Reliable, volatile: heartbeats matter only while they are fresh; a coordinator
+that joins listens for the next ones.  Not recorded by default (it is not part
+of a run's data), but a recorder given the topic writes it."""
+
 TOPIC_QOS = {
     STATE_TOPIC: STATE_QOS,
     FORECAST_TOPIC: FORECAST_QOS,
     COMMAND_TOPIC: COMMAND_QOS,
     METRICS_TOPIC: METRICS_QOS,
     COORDINATOR_CONFIG_TOPIC: COORDINATOR_CONFIG_QOS,
+    LEASE_TOPIC: LEASE_QOS,
 }
+
+RECORDED_TOPICS = tuple(sorted(t for t in TOPIC_QOS if t != LEASE_TOPIC))
+"""What a recorder writes by default: the run's data (the lease's heartbeats only on request)."""
 
 
 def start_gate(record: bool, monitors: int = 0) -> dict:

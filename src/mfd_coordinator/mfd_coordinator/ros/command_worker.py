@@ -176,6 +176,11 @@ class CommandWorker:
             elif status != "plan":  # a scheduled step of the plan (control_period > 1) neither breaks nor extends a run
                 self.fallbacks_in_a_row = 0
 
+    @property
+    def last_answered_step(self) -> int:
+        """The step of the last answer (-1 before the first); read on the solve thread right after `respond`."""
+        return self._last[0] if self._last is not None else -1
+
     def diagnostics(self) -> dict:
         """This worker's counters for `mfd_msgs_py.diagnostics.coordinator_status`."""
         with self._stats:

@@ -13,6 +13,12 @@ command; the states it is sent are counted, not solved), cleanup drops the
 LP, shutdown ends it.  With `autostart` (the default) the node configures and
 activates itself, as a plain node would; a lifecycle manager starts it with
 `autostart` false.
+
+With `role` primary or standby, two (or more) coordinators share a lease on
+/mfd/coordinator_lease (`mfd_coordinator.lease`, `LeaseKeeper`): each solves
+every state, keeping its LP warm, and only the holder has a /mfd/command
+publisher; a standby takes over when the holder's heartbeats stop for
+`lease_timeout_s` or it is deactivated.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from std_msgs.msg import String
 
 from mfd_coordinator.config import from_params, node_params
 from mfd_coordinator.ros.command_worker import CommandWorker
+from mfd_coordinator.ros.lease_keeper import RANKS, LeaseKeeper
 from mfd_model.messages import dims_of
 from mfd_model.network import load_network
 from mfd_msgs_py import (
@@ -39,7 +46,7 @@ from mfd_msgs_py import (
 )
 from mfd_msgs_py.diagnostics import DEFAULT_PERIOD_S, DiagnosticsPublisher, coordinator_status
 from mfd_msgs_py.managed import AUTOSTART, ManagedNode
-from mfd_msgs_py.ros_node import Param, ParamError, run_node
+from mfd_msgs_py.ros_node import Param, ParamError, log_at, run_node
 
 PROG = "coordinator"
 DESCRIPTION = (
@@ -59,10 +66,14 @@ PARAMS = (
           minimum=0),
     Param("diagnostics_period_s", DEFAULT_PERIOD_S, "publish the node's status on /diagnostics every this many "
           "seconds; 0: never", minimum=0),
+    Param("role", "solo", "solo: the only coordinator, commanding whenever active; primary / standby: one of two "
+          "sharing the lease on /mfd/coordinator_lease (the holder commands, the other solves every state too but "
+          "publishes nothing, and takes over when the holder's heartbeats stop)", choices=("solo", *RANKS)),
+    Param("lease_timeout_s", 2.0, "role primary / standby: a holder unheard for this long is taken over from "
+          "(heartbeats every quarter of it); the same on every coordinator", minimum=0, above=True),
     AUTOSTART,
 )
 
-LOG_LEVELS = ("debug", "info", "warning", "error")
 MATCH_POLL_S = 0.02
 
 
@@ -77,13 +88,14 @@ class CoordinatorNode(ManagedNode):
     the reason logged; with `autostart` they raise, as a plain node's would.
     """
 
-    def __init__(self, context=None, **params):
-        super().__init__("coordinator", PARAMS, context, params)
+    def __init__(self, context=None, node_name: str = "coordinator", **params):
+        super().__init__(node_name, PARAMS, context, params)
         self.service = None
         self.rejected = 0
         self.ignored_inactive = 0  # states and forecasts sent while the node was not active
         self.dropped_at_shutdown = 0  # answers solved while the node was shut down
         self.diagnostics = None
+        self.keeper: LeaseKeeper | None = None
         self.start()
 
     def on_configure(self, state) -> TransitionCallbackReturn:
@@ -100,7 +112,10 @@ class CoordinatorNode(ManagedNode):
         self._config_pub = self.create_publisher(String, COORDINATOR_CONFIG_TOPIC,
                                                  qos_profile(COORDINATOR_CONFIG_TOPIC, "publisher"))
         self._config_pub.publish(to_ros(encode_coordinator_config(dims=dims_of(net), config=config.as_dict())))
-        self._pub = self.create_lifecycle_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
+        if p.role == "solo":
+            self._pub = self.create_lifecycle_publisher(String, COMMAND_TOPIC, qos_profile(COMMAND_TOPIC, "publisher"))
+        else:  # the command publisher exists only while the lease is held
+            self.keeper = LeaseKeeper(self, net.name, p.role, p.lease_timeout_s, self._log)
         self._matched = p.min_command_subscribers == 0
         self.service = CommandWorker(net, lambda: config.coordinator(net), self._publish, self._log, p.hold_steps,
                                      p.forecast_wait_s)
@@ -111,11 +126,21 @@ class CoordinatorNode(ManagedNode):
                                                 self.status, p.diagnostics_period_s)
         self.service.start()
         self.get_logger().info(
-            f"network {net.name!r}, strategy {config.strategy}, horizon {config.horizon}, control period "
-            f"{config.control_period}, solver {config.solver.route}; problem built in "
+            f"network {net.name!r}, role {p.role}, strategy {config.strategy}, horizon {config.horizon}, "
+            f"control period {config.control_period}, solver {config.solver.route}; problem built in "
             f"{self.service.coord.build_time_s:.2f} s"
         )
         return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        if self.keeper is not None:
+            self.keeper.start()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        if self.keeper is not None:
+            self.keeper.stop()  # gives the lease up at once
+        return super().on_deactivate(state)
 
     def release(self) -> None:
         """Undo configure: stop the solver, drop the subscriptions, publishers and LP."""
@@ -124,14 +149,24 @@ class CoordinatorNode(ManagedNode):
         self.service.stop()
         for sub in self._subs:
             self.destroy_subscription(sub)
-        self.destroy_lifecycle_publisher(self._pub)
+        if self.keeper is not None:
+            self.keeper.stop()
+            self.keeper = None
+        else:
+            self.destroy_lifecycle_publisher(self._pub)
         self.destroy_publisher(self._config_pub)
         if self.diagnostics is not None:
             self.diagnostics.close()
         self.service = self.diagnostics = None
 
     def _publish(self, text: str) -> None:
-        """Publish a command (on the solve thread); the first waits until the subscribers have matched."""
+        """Publish a command (on the solve thread); the first waits until the subscribers have matched.
+
+        With a lease the keeper decides whether it goes out now, later (at a takeover) or never.
+        """
+        if self.keeper is not None:
+            self.keeper.publish(self.service.last_answered_step, text)
+            return
         if not self._matched:
             deadline = time.monotonic() + self.p.startup_timeout_s
             while self._pub.get_subscription_count() < self.p.min_command_subscribers and time.monotonic() < deadline:
@@ -150,8 +185,7 @@ class CoordinatorNode(ManagedNode):
             self.dropped_at_shutdown += 1
 
     def _log(self, level: str, text: str) -> None:
-        logger = self.get_logger()
-        getattr(logger, level if level in LOG_LEVELS else "info")(text)
+        log_at(self.get_logger(), level, text)
 
     def _take(self, kind: str, submit, msg) -> None:
         if not self.active:  # configured but not active: nothing is solved, nothing published
@@ -174,7 +208,8 @@ class CoordinatorNode(ManagedNode):
 
     def status(self):
         """The node's diagnostic status (`mfd_msgs_py.diagnostics.coordinator_status`)."""
-        return coordinator_status({**self.service.diagnostics(), "messages_rejected": self.rejected,
+        lease = self.keeper.diagnostics() if self.keeper is not None else {"role": "solo"}
+        return coordinator_status({**self.service.diagnostics(), **lease, "messages_rejected": self.rejected,
                                    "active": self.active})
 
     def close(self) -> None:

@@ -20,9 +20,21 @@ from mfd_msgs_py import COMMAND_TOPIC, STATE_TOPIC
 from mfd_msgs_py.domains import ros_env
 
 
-def _coordinator_argv(net_path: Path, horizon: int) -> list[str]:
+def _coordinator_argv(net_path: Path, horizon: int, *ros_args: str) -> list[str]:
     return [sys.executable, "-m", "mfd_coordinator.ros.coordinator_node", "--ros-args",
-            "-p", f"network_config:={net_path}", "-p", f"horizon:={horizon}", "-p", f"hold_steps:={HOLD_STEPS}"]
+            "-p", f"network_config:={net_path}", "-p", f"horizon:={horizon}", "-p", f"hold_steps:={HOLD_STEPS}",
+            *ros_args]
+
+
+def expected_source(k: int, down_from: int, fresh_from: int, last: int | None) -> tuple:
+    """(step, source, applied) the simulator must show at step `k` when no coordinator answers steps
+    `down_from` .. `fresh_from - 1`: fresh, or held while the last command (from step `last`) is valid, then
+    default."""
+    if k < down_from or k >= fresh_from or (last is not None and last == k):
+        return (k, "fresh", k)
+    if last is not None and k <= last + HOLD_STEPS - 1:
+        return (k, "held", last)
+    return (k, "default", None)
 
 
 def _endpoints(sim) -> tuple[set, set]:
@@ -100,14 +112,7 @@ def run_coordinator_kill(setup: Setup, kill_at: int | None = None, down_steps: i
         # command's window, then default, and fresh again from the step after the new one joined
         ok, bad = True, []
         for k, src, applied in trace.steps:
-            if k < ks or k > kr:
-                exp = (k, "fresh", k)
-            elif last is not None and last == k:
-                exp = (k, "fresh", k)
-            elif last is not None and k <= last + HOLD_STEPS - 1:
-                exp = (k, "held", last)
-            else:
-                exp = (k, "default", None)
+            exp = expected_source(k, ks, kr + 1, last)
             if (k, src, applied) != exp:
                 ok = False
                 bad.append(((k, src, applied), exp))

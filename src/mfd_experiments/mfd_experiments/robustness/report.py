@@ -11,7 +11,7 @@ from mfd_model.network import Network
 from mfd_model.runner import everyone_exited
 from mfd_model.state import StepRecord, trajectory_difference
 
-FAULT_KEYS = ("dropped", "delayed", "kills", "failed_solves", "restarts")  # what counts as an injected fault
+FAULT_KEYS = ("dropped", "delayed", "kills", "freezes", "failed_solves", "restarts")  # what counts as an injected fault
 METRIC_KEYS = ("avg_total_min", "avg_travel_min", "avg_waiting_min", "total_time_spent_veh_h", "max_buffer_veh")
 
 

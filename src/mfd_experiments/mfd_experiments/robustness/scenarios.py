@@ -3,7 +3,8 @@
 `SCENARIOS` names them; `run_all` builds the network (`network`), runs the
 fault-free closed loop without ROS as the reference, runs the chosen
 scenarios (`lockstep`: ``fault-free``, ``drop``, ``delay``,
-``simulator-restart``; `coordinator_kill`; `solver_failure`) and sums up
+``simulator-restart``; `coordinator_kill`; `coordinator_faults`: ``coordinator-freeze``,
+``standby-kill``, ``standby-freeze``; `solver_failure`) and sums up
 their reports.
 """
 
@@ -16,6 +17,7 @@ from typing import Callable
 
 from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_experiments.closed_loop import run_closed_loop
+from mfd_experiments.robustness.coordinator_faults import FAULTS, run_coordinator_fault
 from mfd_experiments.robustness.coordinator_kill import run_coordinator_kill
 from mfd_experiments.robustness.lockstep import run_relay_scenario, run_simulator_restart
 from mfd_experiments.robustness.network import Setup, small_network_dict, write_network
@@ -25,7 +27,7 @@ from mfd_experiments.robustness.solver_failure import run_solver_failure
 from mfd_model.network import load_network
 from mfd_sim.plant import run_plant
 
-SCENARIOS = ("fault-free", "drop", "delay", "coordinator-kill", "solver-failure", "simulator-restart")
+SCENARIOS = ("fault-free", "drop", "delay", "coordinator-kill", *FAULTS, "solver-failure", "simulator-restart")
 
 
 def run_all(
@@ -64,6 +66,8 @@ def run_all(
                     add(run_relay_scenario(setup, name, fate, seed))
             elif name == "coordinator-kill":
                 add(run_coordinator_kill(setup))
+            elif name in FAULTS:
+                add(run_coordinator_fault(setup, name))
             elif name == "solver-failure":
                 for mode, count in (("time-limit", 3), ("infeasible", 3), ("exception", horizon + 2)):
                     add(run_solver_failure(setup, mode, count=count))
