@@ -63,8 +63,8 @@ def test_coordinator_ok_and_its_values():
     st = _coord()
     assert (st.level, st.message) == (OK, "2 steps answered")
     assert st.values == {
-        "active": "true", "role": "solo", "last_solve_time_s": "0.2", "solve_time_p99_s": "0.2", "solves_in_window": "2",
-        "last_status": "optimal",
+        "active": "true", "role": "solo", "last_solve_time_s": "0.2", "solve_time_p99_s": "0.2",
+        "solves_in_window": "2", "last_status": "optimal",
         "fallbacks_in_a_row": "0", "plan_age_steps": "0", "steps_answered": "2", "states_skipped": "0",
         "messages_rejected": "0", "sampling_time_s": "60.0"}
     before = _coord(solve_times=[], last_solve_time_s=None, last_status="", steps_answered=0, plan_age_steps=-1)
