@@ -19,6 +19,7 @@ from mfd_msgs_py import (
     CommandMsg,
     Dims,
     ForecastMsg,
+    LeaseMsg,
     MessageError,
     MetricsMsg,
     StateMsg,
@@ -183,7 +184,7 @@ def test_every_example_in_schemas_md_decodes():
     doc_dims = Dims(region_ids=(1, 2), origin_ids=(1,), destination_ids=(2,),
                     edges=((1, 2), (2, 1)), G=2, S=3, network="two-regions")  # fmt: skip
     kinds = [type(decode(text, doc_dims)) for text in examples]
-    assert kinds == KINDS
+    assert kinds == [*KINDS, LeaseMsg]
 
 
 # ---- validation: one case per rule, each must name the field and the reason ----

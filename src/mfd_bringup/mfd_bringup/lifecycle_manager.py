@@ -11,6 +11,12 @@ be brought up (its service does not appear, a transition fails or takes too
 long) it logs which node and why, and ends with status 1, leaving the nodes
 as they are (the caller, launch or `mfd-suite`, stops the run).
 
+A request left unanswered for `RESEND_S` is given up and the node's state
+asked again: on a busy machine DDS can lose a service's response (the
+server answers before its reply writer has matched the client), and the
+state says whether the transition happened.  `transition_timeout_s` bounds
+the whole wait for one transition, resends included.
+
 The nodes are started with ``autostart:=false``.  It is the counterpart of
 nav2's lifecycle manager, without its bonds: the suite's health is on
 /diagnostics.
@@ -38,8 +44,10 @@ PARAMS = (
           "bag or builds the SUMO scenario)", minimum=0, above=True),
 )
 POLL_S = 0.05
+RESEND_S = 5.0  # an unanswered request is given up and the state asked again after this long
 # from each state, the transition towards active
 TOWARDS_ACTIVE = {"unconfigured": Transition.TRANSITION_CONFIGURE, "inactive": Transition.TRANSITION_ACTIVATE}
+TRANSITIONING = ("configuring", "activating", "deactivating", "cleaningup", "shuttingdown", "errorprocessing")
 LABELS = {Transition.TRANSITION_CONFIGURE: "configure", Transition.TRANSITION_ACTIVATE: "activate"}
 
 
@@ -62,7 +70,8 @@ class LifecycleManager(Node):
         self._pending = list(self.p.node_names)
         self._services_of: dict = {}
         self._future = None
-        self._since = time.monotonic()  # when the current wait (service, call) began
+        self._since = time.monotonic()  # when the current wait (service, transition) began
+        self._sent = self._since  # when the request in flight was sent
         self._timer = self.create_timer(POLL_S, self._on_poll)
         self.get_logger().info(f"bringing up {', '.join(self.p.node_names)}")
 
@@ -90,11 +99,19 @@ class LifecycleManager(Node):
                                "(not started, or not a managed node)")
                 return
             self._future, self._asked, self._since = get.call_async(GetState.Request()), None, now
+            self._sent = now
         elif self._future.done():
             self._answered(name, change, now)
         elif now - self._since > self.p.transition_timeout_s:
             what = "its state" if self._asked is None else LABELS[self._asked]
             self._fail(f"{name}: {what} not answered within {self.p.transition_timeout_s:g} s")
+        elif now - self._sent > RESEND_S:  # the answer may be lost: ask where the node is now
+            (get if self._asked is None else change).remove_pending_request(self._future)
+            self._future, self._sent = get.call_async(GetState.Request()), now
+            if self._asked is not None:
+                self.get_logger().warning(f"{name}: {LABELS[self._asked]} not answered after {RESEND_S:g} s, "
+                                          "asking its state")
+            self._asked = None
 
     def _answered(self, name: str, change, now: float) -> None:
         result, asked, self._future = self._future.result(), self._asked, None
@@ -109,12 +126,15 @@ class LifecycleManager(Node):
                 self._pending.pop(0)
                 self._since = now
                 return
+            if label in TRANSITIONING:  # a transition under way (asked before a resend): ask again
+                return
             if label not in TOWARDS_ACTIVE:
                 self._fail(f"{name}: in state {label!r}, from which it cannot be brought up")
                 return
             transition = TOWARDS_ACTIVE[label]
             request = ChangeState.Request(transition=Transition(id=transition))
             self._future, self._asked, self._since = change.call_async(request), transition, now
+            self._sent = now
             return
         # a transition succeeded: ask the state again (the next step, or active)
         self._future = None
