@@ -63,7 +63,7 @@ MANAGED = {"autostart": False}
 def test_launch_starts_the_three_nodes_managed_and_ends_with_the_simulator(monkeypatch):
     declared, actions = _actions(monkeypatch, params_file="/p.yaml", bag_path="/bags/run1")
     assert declared == {"params_file": "", "record": "true", "bag_path": "", "foxglove": "false",
-                        "foxglove_port": "8765"}
+                        "foxglove_port": "8765", "standby": "false"}
     nodes = _nodes(actions)
     assert {n: (k["package"], k["executable"]) for n, k in nodes.items()} == {
         "recorder": ("mfd_bags", "recorder"),
@@ -101,6 +101,26 @@ def test_launch_with_the_live_view_waits_for_it_too(monkeypatch, record):
                                                             "min_forecast_subscribers": 2 + r,
                                                             "min_metrics_subscribers": 1 + r,
                                                             "min_command_listeners": 1 + r}, MANAGED]
+
+
+def test_launch_with_a_standby_starts_two_coordinators_sharing_the_lease(monkeypatch, tmp_path):
+    params = tmp_path / "p.yaml"
+    params.write_text("coordinator:\n  ros__parameters:\n    horizon: 7\nsimulator:\n  ros__parameters:\n"
+                      "    scenario: light\n")
+    _, actions = _actions(monkeypatch, params_file=str(params), standby="true")
+    nodes = _nodes(actions)
+    assert (nodes["coordinator_standby"]["package"], nodes["coordinator_standby"]["executable"]) == (
+        "mfd_coordinator", "coordinator")
+    gate = {"min_command_subscribers": 2}
+    assert nodes["coordinator"]["parameters"] == [str(params), gate, MANAGED, {"role": "primary"}]
+    # the file's coordinator section does not reach a node of another name: it is passed on, so both plan alike
+    assert nodes["coordinator_standby"]["parameters"] == [str(params), gate, MANAGED, {"horizon": 7},
+                                                          {"role": "standby"}]
+    # the simulator waits for both coordinators (and the recorder) on the state and forecast topics
+    sim = nodes["simulator"]["parameters"][1]
+    assert (sim["min_state_subscribers"], sim["min_forecast_subscribers"]) == (3, 3)
+    assert nodes["lifecycle_manager"]["parameters"] == [
+        {"node_names": ["recorder", "coordinator", "coordinator_standby", "simulator"]}]
 
 
 def test_the_params_file_defaults_to_the_installed_one(monkeypatch):

@@ -51,6 +51,22 @@ def test_suite_runs_three_processes_and_records_the_run(suite_run):
     assert (out / "summary.json").exists() and (out / "results.json").exists()
 
 
+def test_suite_with_a_standby_runs_both_coordinators_and_commands_each_step_once(tmp_path):
+    out = tmp_path / "standby"
+    p = subprocess.run(_suite_argv(out, "--standby", "--steps", str(N), "--json", "--timeout", "120"),
+                       capture_output=True, text=True, timeout=180, env=ros_env(0))
+    assert p.returncode == 0, p.stderr[-3000:]
+    summary = json.loads(p.stdout)
+    assert summary["results"]["command_sources"] == {"fresh": N} and summary["bag"]["missing"] == {}
+    assert "[coordinator_standby]" in p.stderr and "role standby" in p.stderr
+    bag = read_bag(out / "bag")
+    steps = [json.loads(m.text)["valid_from_step"] for m in bag.messages if m.topic == "/mfd/command"]
+    assert sorted(steps) == sorted(set(steps)) and set(range(N)) <= set(steps)  # one command per step
+    ref = run_closed_loop(NET, NET.scenario(), ProblemSettings(horizon=H), max_steps=N)
+    run = decode_run(read_bag(out / "bag"), dims_of(NET))
+    np.testing.assert_allclose(run.metrics[N - 1].density, ref.records[N - 1].density, rtol=0, atol=1e-9)
+
+
 def test_suite_trajectory_equals_the_closed_loop(suite_run):
     _, out = suite_run
     ref = run_closed_loop(NET, NET.scenario(), ProblemSettings(horizon=H), max_steps=N)

@@ -1,7 +1,7 @@
 """Simulator, coordinator and (optionally) the recorder, for a ROS 2 install.
 
     ros2 launch mfd_bringup mfd_suite.launch.py [params_file:=/abs/path.yaml] [record:=true]
-        [bag_path:=/abs/bag_dir] [foxglove:=false] [foxglove_port:=8765]
+        [bag_path:=/abs/bag_dir] [foxglove:=false] [foxglove_port:=8765] [standby:=false]
 
 `params_file` defaults to the installed share/mfd_bringup/config/suite.params.yaml
 (the default case), as nav2_bringup does with its parameters.
@@ -12,12 +12,16 @@ order, the recorder first, and ends.  The run ends when the simulator does (its 
 launch down; launch then sends SIGINT to the others and the recorder
 finalises its bag.  With foxglove:=true the live view (`foxglove_view`)
 serves the run to Foxglove on foxglove_port, and the simulator and the
-coordinator wait for it as for the recorder.  The pip install's `mfd-suite`
-does the same without launch.
+coordinator wait for it as for the recorder.  With standby:=true a second
+coordinator, `coordinator_standby`, runs beside the first (roles primary and
+standby, sharing the lease; the params file's coordinator section is passed
+to it too, so both plan alike).  The pip install's `mfd-suite` does the
+same without launch.
 """
 
 import os
 
+import yaml
 from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
@@ -32,21 +36,41 @@ def _flag(context, name: str) -> bool:
     return LaunchConfiguration(name).perform(context).lower() in ("true", "1", "yes")
 
 
+def _coordinator_section(params_file: str) -> dict:
+    """The params file's coordinator parameters, for a coordinator of another name (the standby)."""
+    if not params_file:
+        return {}
+    with open(params_file) as f:
+        data = yaml.safe_load(f) or {}
+    for key in ("coordinator", "/coordinator"):
+        if key in data:
+            return dict((data[key] or {}).get("ros__parameters") or {})
+    return {}
+
+
 def _nodes(context):
     params_file = LaunchConfiguration("params_file").perform(context)
     record = _flag(context, "record")
     foxglove = _flag(context, "foxglove")
+    standby = _flag(context, "standby")
     bag_path = LaunchConfiguration("bag_path").perform(context)
     files = [params_file] if params_file else []
     monitors = 1 if foxglove else 0
     # later entries win: the simulator must wait for the recorder (and the view) too, or they miss step 0
     managed = {"autostart": False}  # the lifecycle manager brings them up, in order
     simulator = Node(package="mfd_sim", executable="simulator", name="simulator",
-                     parameters=files + [start_gate(record, monitors), managed], output="screen")
-    order = (["recorder"] if record else []) + ["coordinator", "simulator"]
+                     parameters=files + [start_gate(record, monitors, 2 if standby else 1), managed],
+                     output="screen")
+    coordinators = ["coordinator", "coordinator_standby"] if standby else ["coordinator"]
+    order = (["recorder"] if record else []) + coordinators + ["simulator"]
+    # with a standby: the roles, and the file's coordinator section for the node of the other name
+    lease = {"coordinator": [{"role": "primary"}],
+             "coordinator_standby": [_coordinator_section(params_file), {"role": "standby"}]} if standby else {}
     actions = [
-        Node(package="mfd_coordinator", executable="coordinator", name="coordinator",
-             parameters=files + [command_gate(record, monitors), managed], output="screen"),
+        *(Node(package="mfd_coordinator", executable="coordinator", name=name,
+               parameters=files + [command_gate(record, monitors), managed] + lease.get(name, []),
+               output="screen")
+          for name in coordinators),
         simulator,
         Node(package="mfd_bringup", executable="lifecycle_manager", name="lifecycle_manager",
              parameters=[{"node_names": order}], output="screen"),
@@ -83,5 +107,7 @@ def generate_launch_description():
                               description="serve the run live to Foxglove (foxglove_view)"),
         DeclareLaunchArgument("foxglove_port", default_value="8765",
                               description="port of the live view's WebSocket server"),
+        DeclareLaunchArgument("standby", default_value="false",
+                              description="a standby coordinator beside the primary, taking over if it fails"),
         OpaqueFunction(function=_nodes),
     ])

@@ -11,7 +11,9 @@ to Foxglove (`foxglove_view`), and the simulator waits for it too.  When the
 simulator ends (or on Ctrl-C / SIGTERM, or --timeout), the suite stops the
 coordinator, then the view and the recorder, which finalises the bag, and
 prints the run's metrics, the metrics recomputed from the bag and how the
-commands were made.  Everything lands in --out.
+commands were made.  Everything lands in --out.  With --standby a second
+coordinator, ``coordinator_standby``, runs beside the first (roles primary
+and standby, the same settings: docs/ros.md, A standby coordinator).
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, help="stop after this many steps (default: until the network is empty)")
     ap.add_argument("--out", help="output directory (default: results/suite/<date>-<time>)")
     ap.add_argument("--no-record", action="store_true", help="run without the recorder")
+    ap.add_argument("--standby", action="store_true",
+                    help="run a standby coordinator beside the primary (role primary / standby, the same settings)")
     ap.add_argument("--foxglove", action="store_true",
                     help="also serve the run live to Foxglove (the foxglove_view node; docs/ros.md)")
     ap.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
@@ -102,6 +106,7 @@ def _file_param(path: str | None, node: str, name: str):
 NODE_MODULES = ("mfd_sim.simulator_node", "mfd_coordinator.ros.coordinator_node", "mfd_bags.recorder_node",
                 "mfd_foxglove.view_node", "mfd_bringup.lifecycle_manager")
 MANAGER = "lifecycle_manager"
+STANDBY = "coordinator_standby"
 
 
 def check_children(children: dict, params_file: str | None) -> None:
@@ -133,12 +138,13 @@ def check_children(children: dict, params_file: str | None) -> None:
                 raise ParamError(f"{name}: {err}") from None
 
 
-def _node_argv(module: str, params_file: str | None, params: dict) -> list[str]:
-    argv = [sys.executable, "-m", module, "--ros-args"]
+def _node_argv(module: str, params_file: str | None, params: dict, name: str) -> list[str]:
+    argv = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}"]
     if params_file:
         argv += ["--params-file", str(Path(params_file).resolve())]
     for k, v in params.items():
-        value = json.dumps(v) if isinstance(v, bool) else str(v)  # true/false for ROS
+        # YAML values: true/false, a flow list, "" for an empty string
+        value = json.dumps(v) if isinstance(v, (bool, list)) or v == "" else str(v)
         argv += ["-p", f"{k}:={value}"]
     return argv
 
@@ -151,7 +157,7 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
         "results_path": str(out / "results.json"),
         "exit_on_done": True,
         "mode": "lockstep",
-        **start_gate(record, monitors),
+        **start_gate(record, monitors, coordinators=2 if args.standby else 1),
     }
     coord = command_gate(record, monitors)
     rec = {"bag_path": str(out / "bag")}
@@ -182,6 +188,11 @@ def plan_children(args, out: Path) -> dict[str, tuple[str, dict]]:
     if args.foxglove:
         children["foxglove_view"] = ("mfd_foxglove.view_node", view)
     children["coordinator"] = ("mfd_coordinator.ros.coordinator_node", coord)
+    if args.standby:
+        # the params file's coordinator section does not reach a node of another name: it is passed on
+        section = _section(read_params_file(args.params_file), "coordinator")
+        coord["role"] = "primary"
+        children[STANDBY] = ("mfd_coordinator.ros.coordinator_node", {**section, **coord, "role": "standby"})
     children["simulator"] = ("mfd_sim.simulator_node", sim)
     # the managed nodes wait for the lifecycle manager, which brings them up recorder first
     managed = [name for name in children if name != "foxglove_view"]
@@ -286,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         for name, (module, params) in planned.items():
-            children[name] = Child(name, _node_argv(module, args.params_file, params), env, quiet=args.quiet)
+            children[name] = Child(name, _node_argv(module, args.params_file, params, name), env, quiet=args.quiet)
         deadline = time.monotonic() + args.timeout if args.timeout > 0 else None
         ended = wait_any(list(children.values()), stop, deadline)
         if ended is not None and ended.name == MANAGER and ended.returncode == 0:  # all up: the run goes on
@@ -306,8 +317,9 @@ def main(argv: list[str] | None = None) -> int:
         if sim is not None:
             sim_code = sim.stop()
             code = code or (1 if sim_code not in (0, None) and not interrupted.is_set() else 0)
-        if "coordinator" in children:
-            children["coordinator"].stop()
+        for name in ("coordinator", STANDBY):
+            if name in children:
+                children[name].stop()
         if "recorder" in children or "foxglove_view" in children:
             time.sleep(DRAIN_S)
         if "foxglove_view" in children:

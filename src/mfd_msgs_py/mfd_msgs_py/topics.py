@@ -98,14 +98,15 @@ RECORDED_TOPICS = tuple(sorted(t for t in TOPIC_QOS if t != LEASE_TOPIC))
 """What a recorder writes by default: the run's data (the lease's heartbeats only on request)."""
 
 
-def start_gate(record: bool, monitors: int = 0) -> dict:
-    """The simulator's start-up parameters for the suite: the coordinator, the
-    recorder when recording, and `monitors` (a live view: subscribed to every
-    topic, as a recorder is) matched on every topic before step 0."""
+def start_gate(record: bool, monitors: int = 0, coordinators: int = 1) -> dict:
+    """The simulator's start-up parameters for the suite: the coordinator (and a
+    standby: `coordinators` 2), the recorder when recording, and `monitors` (a
+    live view: subscribed to every topic, as a recorder is) matched on every
+    topic before step 0."""
     r = (1 if record else 0) + monitors
     return {
-        "min_state_subscribers": 1 + r,  # coordinator (+ recorder, monitors)
-        "min_forecast_subscribers": 1 + r,
+        "min_state_subscribers": coordinators + r,  # coordinators (+ recorder, monitors)
+        "min_forecast_subscribers": coordinators + r,
         "min_metrics_subscribers": r,
         "min_command_listeners": r,  # besides the simulator itself
     }
