@@ -189,3 +189,48 @@ def test_the_lifecycle_manager_names_the_node_it_cannot_bring_up(ros, tmp_path):
     missing = ros.add(LifecycleManager(context=ros.context, node_names=["nobody"], service_timeout_s=0.5))
     assert ros.spin_until(lambda: missing.finished, LIMIT_S)
     assert missing.exit_code == 1 and missing.failure.startswith("nobody: no lifecycle services after 0.5 s")
+
+
+def test_the_lifecycle_manager_asks_again_when_a_transition_is_never_answered(ros, monkeypatch):
+    """A lost service response: configure happens but its answer never comes; the manager asks the state again."""
+    import threading
+
+    from lifecycle_msgs.msg import State
+    from rclpy.callback_groups import ReentrantCallbackGroup
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+
+    import mfd_bringup.lifecycle_manager as lm
+
+    monkeypatch.setattr(lm, "RESEND_S", 0.3)
+    release, label = threading.Event(), {"now": "unconfigured"}
+    node = Node("lossy", context=ros.context)
+    group = ReentrantCallbackGroup()
+
+    def change(request, response):
+        if request.transition.id == Transition.TRANSITION_CONFIGURE:
+            label["now"] = "inactive"
+            release.wait(LIMIT_S)  # the transition happened; its answer is held back until the test ends
+        else:
+            label["now"] = "active"
+        response.success = True
+        return response
+
+    def get(request, response):
+        response.current_state = State(label=label["now"])
+        return response
+
+    node.create_service(ChangeState, "/lossy/change_state", change, callback_group=group)
+    node.create_service(GetState, "/lossy/get_state", get, callback_group=group)
+    executor = MultiThreadedExecutor(num_threads=3, context=ros.context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        manager = ros.add(lm.LifecycleManager(context=ros.context, node_names=["lossy"]))
+        assert ros.spin_until(lambda: manager.finished, LIMIT_S)
+        assert manager.exit_code == 0 and manager.brought_up == ["lossy"] and label["now"] == "active"
+    finally:
+        release.set()
+        executor.shutdown(timeout_sec=5)
+        node.destroy_node()
