@@ -275,3 +275,42 @@ def test_an_ev_that_lost_its_station_stop_draws_again_in_the_next_region(tmp_pat
     assert v.charged_at not in (-1, r), (v.status, v.regions)  # not at r: it passed r's station
     assert plant.counts["stops_lost"] == 1 and plant.counts["ev_exited_uncharged"] == 0
     assert trace.final_state.exited == len(scn.trips)
+
+
+def _a_vehicle_sent_past_its_goal(plant, cmd):
+    """Step `cmd` until a vehicle sent to a neighbour has route streets beyond that region; the vehicle and the
+    first such street."""
+    scn = plant.scn
+    for _ in range(30):
+        plant.step(cmd)
+        for vid, v in plant.vehicles.items():
+            road = libsumo.vehicle.getRoadID(vid) if v.status == NETWORK else ""
+            if v.target != "edge" or not road or road.startswith(":"):
+                continue
+            route = libsumo.vehicle.getRoute(vid)
+            regions = [scn.edge_region.get(e) for e in route]
+            in_goal = [i for i, r in enumerate(regions) if r == v.goal]
+            beyond = [i for i in range(in_goal[-1] + 1, len(route)) if regions[i] != v.goal] if in_goal else []
+            if beyond and route.index(road) < in_goal[0]:
+                return vid, route[beyond[0]]
+    raise AssertionError("no vehicle was sent through a region on its way")
+
+
+def test_a_teleport_past_the_region_a_vehicle_was_sent_to_makes_it_draw_again(tmp_path):
+    scn = scenario(tmp_path, shares=(1.0, 0.0, 0.0))
+    net = scn.net
+    cmd = default_command(net)  # origin 1 -> destination 3 the long way round, 1 -> 2 -> 4 -> 3, as above
+    cmd.route[:, 1, 0] = 0.0
+    for a, b in [(0, 1), (1, 3), (3, 2)]:
+        cmd.route[edge_index(net, a, b), 1, 0] = 1.0
+    with SumoPlant(scn) as plant:
+        vid, street = _a_vehicle_sent_past_its_goal(plant, cmd)
+        v = plant.vehicles[vid]
+        plant._after_teleport(vid, v)  # a teleport that lands before the goal region keeps the way there
+        assert v.target == "edge" and not v.decide
+        # SUMO's teleport moves a vehicle on along its route: here past the whole region it was sent to
+        libsumo.vehicle.moveTo(vid, f"{street}_0", 0.0)
+        plant._after_teleport(vid, v)
+        assert v.target == "" and v.decide and plant.counts["goals_skipped_by_teleport"] == 1
+        trace = run(plant, lambda st: Decision(cmd))
+    assert trace.final_state.exited == len(scn.trips)

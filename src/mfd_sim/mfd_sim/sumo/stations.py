@@ -14,10 +14,24 @@ class ChargingStations:
     """An EV sent to a station, parked there, released from its queue, or freed of a stop a teleport skipped."""
 
     def _after_teleport(self, vid: str, v: _Veh) -> None:
-        """A teleport (SUMO's way out of a jam) skips the stops it jumps over: free what was held."""
+        """A teleport (SUMO's way out of a jam) moves a vehicle on along its route, past what it jumps over.
+
+        A station stop jumped over frees what was held there.  A region it was
+        sent to and jumped over would never be entered, so the vehicle would
+        never draw again (and an EV never charge): it draws again where it lands.
+        """
         if v.target in ("charge", "queue") and not self._has_station_stop(vid):
             self._station_lost(v)
             self.counts["stops_skipped_by_teleport"] += 1
+        elif v.target == "edge" and v.goal not in self._regions_ahead(vid):
+            v.target, v.decide, v.wait_edge = "", True, ""
+            self.counts["goals_skipped_by_teleport"] += 1
+
+    def _regions_ahead(self, vid: str) -> set[int]:
+        """The regions of the streets left on `vid`'s route, the one it is on included."""
+        route = self.ts.vehicle.getRoute(vid)
+        at = max(self.ts.vehicle.getRouteIndex(vid), 0)
+        return {self.scn.edge_region[e] for e in route[at:] if e in self.scn.edge_region}
 
     def _has_station_stop(self, vid: str) -> bool:
         return any(s.stoppingPlaceID for s in self.ts.vehicle.getStops(vid))
