@@ -59,3 +59,6 @@ def test_the_row_the_trajectory_and_the_records_agree_on_a_saturated_bottleneck(
     assert out.row["max_wait_beside_free_chargers_steps"] == longest
     assert metrics_from_trajectory(traj)["max_wait_beside_free_chargers_steps"] == longest
     np.testing.assert_array_equal(traj["chargers"], net.chargers)
+    # a trajectory saved before the stations' chargers were cannot tell: not a claim of "never"
+    older = {k: v for k, v in traj.items() if k != "chargers"}
+    assert metrics_from_trajectory(older)["max_wait_beside_free_chargers_steps"] == -1

@@ -248,7 +248,8 @@ SETTINGS = (
             flag="--time-limit"),
     Setting("guard_time_limit_s", "solver", "guard_time_limit_s", "offline runs: a solve stops only at its "
             "iteration budgets, and at this many seconds as a guard against a hung solver (0: a node's rule, the "
-            "solve stops at time_limit_s)", minimum=0, none=0.0, flag="--guard-time-limit"),
+            "solve stops at time_limit_s; a run that steps its own plant then guards at OFFLINE_GUARD_S = 600 s, or "
+            "at time_limit_s if longer)", minimum=0, none=0.0, flag="--guard-time-limit"),
     Setting("solver_threads", "solver", "threads", "solver threads", minimum=1),
     Setting("warm_iteration_limit", "solver", "warm_iteration_limit", "route highs: dual simplex iterations of a "
             "warm start before the interior point takes over (a count, so the choice does not depend on the "

@@ -75,6 +75,8 @@ TIMING_COLUMNS = [
 ]
 COLUMNS = KEY_COLUMNS + MODEL_COLUMNS + TIMING_COLUMNS + ["error"]
 
+# an integer column a trajectory saved before it existed cannot give (0 would claim "never")
+NOT_RECORDED = -1
 _INT_COLUMNS = {"replication", "horizon", "control_period", "steps", "solves", "solver_failures",
                 "solves_over_deadline", "max_wait_beside_free_chargers_steps"}
 _BOOL_COLUMNS = {"all_exited"}
@@ -194,7 +196,7 @@ def metrics_from_trajectory(traj: dict) -> dict:
         "max_density_veh_km": float(np.max(traj["density"], initial=0.0)),
         "conservation_max_rel_error": float(np.max(traj["conservation_rel_error"], initial=0.0)),
         "max_wait_beside_free_chargers_steps": longest_wait_beside_free_chargers(
-            traj["queue"], traj["charging"], traj["chargers"]) if "chargers" in traj else 0,
+            traj["queue"], traj["charging"], traj["chargers"]) if "chargers" in traj else NOT_RECORDED,
         **tracking_columns(traj["tracking_error_veh"]),
         "solves": int(solved.sum()),
         "solver_failures": int((solved & np.isin(source, FAILED_SOURCES)).sum()),
