@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mfd_bags import replay
-from mfd_bags.evaluate import decode_run, recorded_config, recorded_metrics, rerun_coordinator
+from mfd_bags.evaluate import decode_run, recorded_config, recorded_metrics, recorded_steps, rerun_coordinator
 from mfd_bags.recorder_node import RecorderNode
 from mfd_bags.storage import read_bag
 from mfd_coordinator import config as config_module
@@ -86,6 +86,11 @@ def test_bag_holds_every_step_and_its_metrics(recorded, reference):
     assert run.invalid == [] and sorted(run.states) == list(range(N + 1))
     for k, rec in enumerate(reference.records):
         np.testing.assert_allclose(run.metrics[k].density, rec.density, rtol=0, atol=1e-9)
+    for got, rec in zip(recorded_steps(run), reference.records, strict=True):
+        # the stations' queues and chargers, which the bag's metrics rebuild from the next state
+        np.testing.assert_allclose(got.queue, rec.queue, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got.charging, rec.charging, rtol=0, atol=1e-9)
+    assert max(rec.charging.sum() for rec in reference.records) > 0  # EVs charged: the check compares something
     got, want = recorded_metrics(NET, run).as_dict(), sim.session.summary().as_dict()
     for key in want:
         assert got[key] == pytest.approx(want[key], rel=1e-12, abs=1e-12), key

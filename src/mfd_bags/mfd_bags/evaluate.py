@@ -128,7 +128,7 @@ def decode_run(bag: Bag, dims: Dims) -> RecordedRun:
 
 
 @dataclass
-class _RecordedStep:
+class RecordedStep:
     """The fields of `StepRecord` that `summarise` reads, rebuilt from messages."""
 
     demand: float
@@ -145,6 +145,11 @@ class _RecordedStep:
 
 def recorded_metrics(net: Network, run: RecordedRun) -> RunMetrics:
     """Metrics of the recorded steps 0..N-1; needs the states of steps 0..N."""
+    return summarise(net, recorded_steps(run))
+
+
+def recorded_steps(run: RecordedRun) -> list[RecordedStep]:
+    """Each recorded step's `StepRecord` fields that the metrics read, from its metrics and the next state."""
     steps = sorted(run.metrics)
     if steps != list(range(len(steps))):
         raise ValueError(f"metrics: recorded steps are not 0..{len(steps) - 1} without gaps")
@@ -157,12 +162,12 @@ def recorded_metrics(net: Network, run: RecordedRun) -> RunMetrics:
         after = run.states[k + 1]
         demand = after.requested - run.states[k].requested
         records.append(
-            _RecordedStep(
+            RecordedStep(
                 demand, m.exited, m.in_network, m.in_buffers, m.in_queues, m.on_chargers, m.density,
                 m.conservation_rel_error, after.queue.sum(axis=(1, 2)), after.release.sum(axis=(1, 2, 3)),
             )
         )
-    return summarise(net, records)
+    return records
 
 
 @dataclass
