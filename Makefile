@@ -40,7 +40,7 @@ suite: setup
 # 4 x heavy with the origins 16 times as loaded, each cut at 90 steps, in parallel), then the default case and the
 # congested case rush with every strategy and no control, 5 seeds paired
 sumo: setup
-	@echo "make sumo: many hours on 2 cores (a SUMO run of rush takes 6-30 min of a core; wdm's, whose network jams, hours)"
+	@echo "make sumo: about 4 hours on 2 cores (the calibration's 3 runs, 4 x heavy the longest at about half an hour; then 50 SUMO runs of 3-12 min each, two at a time, measured on a 2-core EPYC)"
 	$(BIN)/mfd-sumo --network config/manhattan16-sumo.yaml --calibrate 1,3,4:16 --calibration-steps 90 \
 		--scenarios heavy,rush --strategies proposed,wdm,nc,sp,none --seeds 5 $(COORD) --jobs $(JOBS) --out $(OUT)/sumo
 
