@@ -14,7 +14,7 @@ from mfd_coordinator.ros.command_worker import CommandWorker, status_text
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.command import default_command
 from mfd_model.demand import demand_series
-from mfd_model.messages import command_text, dims_of, state_from_msg
+from mfd_model.messages import command_text, dims_of, forecast_text, state_from_msg
 from mfd_model.network import load_network
 from mfd_model.uncertainty import Uncertainty
 from mfd_msgs_py import (
@@ -217,6 +217,58 @@ def test_service_waits_briefly_for_a_forecast_then_has_no_plan_to_send():
         svc.stop()
     assert sent == []
     assert any("no forecast" in t for _, t in svc.log.lines)
+
+
+def _answers(svc, sent, n, within_s=60.0):
+    end = time.monotonic() + within_s
+    while len(sent) < n and time.monotonic() < end:
+        time.sleep(0.01)
+    return len(sent)
+
+
+def test_service_waits_for_the_forecast_published_with_its_state():
+    """A state may come before its forecast (two topics): the command must not depend on the order."""
+    seen = []
+
+    class Recording(Coordinator):
+        def step(self, state, forecast):
+            seen.append((state.step, np.array(forecast)))
+            return super().step(state, forecast)
+
+    svc, sent, _ = _service(make=lambda: Recording(NET, ProblemSettings(horizon=H)), forecast_wait_s=30.0)
+    (s0, _), (s1, _) = _state_text(0), _state_text(1)
+    f0 = demand_series(NET, NET.scenario(), 0, H)  # as long as the horizon: its slice from step 1 falls short
+    f1 = 2.0 * demand_series(NET, NET.scenario(), 1, H)  # told apart from f0's slice
+    svc.start()
+    try:
+        svc.submit_forecast(forecast_text(0, f0, DIMS))
+        svc.submit_state(s0)
+        assert _answers(svc, sent, 1) == 1
+        svc.submit_state(s1)  # before its forecast: f0 covers step 1, but not the horizon
+        time.sleep(0.5)
+        assert len(sent) == 1  # still waiting
+        svc.submit_forecast(forecast_text(1, f1, DIMS))
+        assert _answers(svc, sent, 2) == 2
+    finally:
+        svc.stop()
+    assert [k for k, _ in seen] == [0, 1]
+    np.testing.assert_array_equal(seen[1][1], f1)
+
+
+def test_service_waits_once_at_most_for_a_forecast_published_only_once():
+    svc, sent, _ = _service(forecast_wait_s=1.0)
+    forecast = demand_series(NET, NET.scenario(), 0, 4 * H)  # covers the first steps' horizons
+    svc.start()
+    try:
+        svc.submit_forecast(forecast_text(0, forecast, DIMS))
+        for k in range(4):
+            svc.submit_state(_state_text(k)[0])
+            assert _answers(svc, sent, k + 1) == k + 1
+    finally:
+        svc.stop()
+    assert [decode_command(t, DIMS).status for t in sent] == ["optimal"] * 4
+    # step 1 waited for a forecast that might come with its state (one had come with step 0's); later ones not
+    assert svc.forecast_waits == 1
 
 
 def test_service_repeats_itself_restarts_and_keeps_the_last_plan():

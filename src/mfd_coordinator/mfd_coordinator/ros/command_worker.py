@@ -15,6 +15,12 @@ Rules (each logged when it applies):
 * the forecast used for step k is the newest one covering k, sliced to start
   at k; if none covers k within ``forecast_wait_s``, the coordinator does not
   solve on a guess: it answers from its last good plan, or not at all;
+* a state may arrive before the forecast published with it (another topic,
+  so no order between them): while the newest covering forecast is shorter
+  than the horizon, or a forecast came with the last state answered and none
+  yet with this one, the worker waits up to ``forecast_wait_s`` for a newer
+  one, so that the command does not depend on which message came first (and
+  a recorded run replays exactly);
 * an exception from the coordinator (it should return a fallback, not raise)
   is logged and answered like a missing forecast, from the last good plan.
 """
@@ -93,6 +99,8 @@ class CommandWorker:
         self._short_forecast_warned = False
         self.answered = 0
         self.skipped = 0
+        self.forecast_waits = 0  # states that waited for a newer forecast than one covering them
+        self._waited_for: PlantState | None = None
         # what /diagnostics reports; written on the solve thread, read by `diagnostics()` on the executor's
         self._stats = threading.Lock()
         self.solve_times: deque = deque(maxlen=SOLVE_TIME_WINDOW)
@@ -122,6 +130,14 @@ class CommandWorker:
 
     def _forecast_for(self, step: int) -> np.ndarray | None:
         return covering_forecast(self._forecasts, step)
+
+    def _newer_forecast_due(self, step: int, forecast: np.ndarray) -> bool:
+        """Whether a forecast starting at `step` is likely on its way (the rule in the module's docstring)."""
+        starts = {s for s, _ in self._forecasts}
+        if step in starts:
+            return False
+        came_with_last = self._last is not None and self._last[0] == step - 1 and step - 1 in starts
+        return forecast.shape[0] < self.coord.horizon or came_with_last
 
     # -- answering ------------------------------------------------------------------
     def respond(self, state: PlantState, forecast: np.ndarray | None) -> str | None:
@@ -237,7 +253,10 @@ class CommandWorker:
                 state, arrived = self._pending
                 forecast = self._forecast_for(state.step)
                 left = arrived + self.forecast_wait_s - time.monotonic()
-                if forecast is None and left > 0:
+                if left > 0 and (forecast is None or self._newer_forecast_due(state.step, forecast)):
+                    if forecast is not None and self._waited_for is not state:
+                        self._waited_for = state
+                        self.forecast_waits += 1
                     self._cv.wait(left)  # a forecast, a newer state or stop wakes us
                     continue
                 self._pending = None
