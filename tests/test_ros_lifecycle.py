@@ -57,7 +57,7 @@ def test_the_coordinator_answers_only_while_active(ros):
     steps = []
     listener = ros.node("listener")
     listener.create_subscription(String, COMMAND_TOPIC, lambda m: steps.append(
-        decode_command(from_ros(m), DIMS).valid_from_step), qos_profile(COMMAND_TOPIC))
+        decode_command(from_ros(m), DIMS).valid_from_step), qos_profile(COMMAND_TOPIC, "recorder"))  # counts all
     # the simulator goes on with its default command when no command comes within the lock-step timeout
     sim = ros.add(SimulatorNode(context=ros.context, max_steps=N, forecast_steps=H, exit_on_done=False, log_every=0,
                                 lockstep_timeout_s=0.3))

@@ -305,8 +305,9 @@ def test_the_first_command_waits_until_every_expected_subscriber_has_matched(ros
     ros.spin_for(0.5)
     assert sim.session.step == 0 and dict(sim.session.sources) == {}  # no command sent yet
     got = []
+    # it counts every command, so it keeps as many as the recorder does (depth 1 loses one when it lags)
     ros.node("late").create_subscription(String, COMMAND_TOPIC, lambda m: got.append(m.data),
-                                         qos_profile(COMMAND_TOPIC))
+                                         qos_profile(COMMAND_TOPIC, "recorder"))
     assert ros.spin_until(lambda: sim.session.done, SPIN_LIMIT_S)
     ros.spin_for(0.3)
     assert dict(sim.session.sources) == {"fresh": 3}

@@ -30,12 +30,14 @@ def _pair(ros):
 
 
 def _listen(ros):
+    # it counts every message, as the recorder does, so it keeps as many: with the command topic's depth 1 a
+    # busy listener lost the taking-over standby's first command (flushed at once, the next one right after)
     steps, beats = [], []
     node = ros.node("listener")
     node.create_subscription(String, COMMAND_TOPIC, lambda m: steps.append(
-        decode_command(from_ros(m), DIMS).valid_from_step), qos_profile(COMMAND_TOPIC))
+        decode_command(from_ros(m), DIMS).valid_from_step), qos_profile(COMMAND_TOPIC, "recorder"))
     node.create_subscription(String, LEASE_TOPIC, lambda m: beats.append(decode_lease(from_ros(m), DIMS)),
-                             qos_profile(LEASE_TOPIC))
+                             qos_profile(LEASE_TOPIC, "recorder"))
     return node, steps, beats
 
 
