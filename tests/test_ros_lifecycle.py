@@ -234,3 +234,13 @@ def test_the_lifecycle_manager_asks_again_when_a_transition_is_never_answered(ro
         release.set()
         executor.shutdown(timeout_sec=5)
         node.destroy_node()
+
+
+def test_a_managed_node_that_cannot_undo_its_configure_is_refused():
+    from mfd_msgs_py.managed import ManagedNode
+
+    class Forgetful(ManagedNode):  # no `release`: cleanup and shutdown would leave what configure opened
+        pass
+
+    with pytest.raises(TypeError, match="release"):
+        Forgetful("forgetful", ())

@@ -10,6 +10,8 @@ node would, and a bad parameter raises from the constructor.
 
 from __future__ import annotations
 
+import abc
+
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 
 from mfd_msgs_py.ros_node import Param, ParamError, declare_params, overrides
@@ -18,7 +20,7 @@ AUTOSTART = Param("autostart", True, "configure and activate at start; false: wa
                   "(a lifecycle manager)")
 
 
-class ManagedNode(LifecycleNode):
+class ManagedNode(LifecycleNode, metaclass=abc.ABCMeta):  # a subclass without `release` cannot be made
     """A lifecycle node whose parameters are a `Param` table (it must hold `AUTOSTART`).
 
     Subclasses implement ``on_configure`` (reporting a bad parameter or file
@@ -76,9 +78,9 @@ class ManagedNode(LifecycleNode):
         self.release()
         return TransitionCallbackReturn.SUCCESS
 
+    @abc.abstractmethod
     def release(self) -> None:
         """Undo configure: what it opened is closed, what it created destroyed (a no-op when unconfigured)."""
-        raise NotImplementedError
 
     def _refusing(self, change_state):
         """The change_state service, answering "not done" for a transition that does not apply.
