@@ -62,3 +62,16 @@ def test_the_row_the_trajectory_and_the_records_agree_on_a_saturated_bottleneck(
     # a trajectory saved before the stations' chargers were cannot tell: not a claim of "never"
     older = {k: v for k, v in traj.items() if k != "chargers"}
     assert metrics_from_trajectory(older)["max_wait_beside_free_chargers_steps"] == -1
+
+
+def test_a_queue_cost_makes_sp_connect_beside_free_chargers_on_a_saturated_bottleneck(bottleneck):
+    # without it every plan connects the queued EVs one step later (docs/performance.md,
+    # EVs queued beside free chargers); with it they connect as soon as a charger is free
+    waits = {}
+    for cost in (0.0, 0.3):
+        out = execute_run(bottleneck, RunSpec("s", CoordinatorConfig().replace(strategy="sp", queue_cost=cost)))
+        assert out.row["all_exited"]
+        waits[cost] = out.row["max_wait_beside_free_chargers_steps"], out.row["avg_total_min"]
+    assert waits[0.0][0] > 50
+    assert waits[0.3][0] <= 10
+    assert waits[0.3][1] <= 1.01 * waits[0.0][1]  # and no worse in total time

@@ -232,6 +232,12 @@ SETTINGS = (
             "of its remaining time (docs/model.md §4)"),
     Setting("terminal_clearance", "problem", "terminal_clearance", "capacity bounds added to the terminal "
             f"cost-to-go, from {', '.join(CLEARANCE)}"),
+    Setting("queue_cost", "problem", "queue_cost", "vehicle-steps a queued EV costs per step on top of its time "
+            "(connect as soon as a charger is free where connecting later costs the same)", minimum=0),
+    Setting("guide_period", "problem", "guide_period", "re-solve the long-horizon guide every this many steps, "
+            "in stages of this many steps, and price the horizon's end by its marginal values (0: no guide; "
+            "docs/model.md §8.4)", minimum=0),
+    Setting("guide_horizon", "problem", "guide_horizon", "steps the long-horizon guide covers", minimum=1),
     Setting("fulfilment", "problem", "fulfilment", "EV charging demand at the horizon's end: a penalty (rolling "
             "horizon) or hard (open loop)", ("penalty", "hard")),
     Setting("unfulfilled_weight", "problem", "unfulfilled_weight", "penalty per unfulfilled charging demand at "

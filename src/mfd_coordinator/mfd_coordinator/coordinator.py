@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from mfd_coordinator.lp.guide import LongHorizonGuide
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
 from mfd_coordinator.lp.problem import CoordinatorProblem, build_problem
@@ -48,6 +49,9 @@ class StepStatus:
     method: str = ""  # how the solver found it (`SolveResult.method`)
     # (R,) vehicles per region the plan in force predicts after this step; None without a plan
     predicted: np.ndarray | None = None
+    # the long-horizon guide re-solved before this step's solve: its solver's time, s (0: not this step)
+    guide_time_s: float = 0.0
+    guide_status: str = ""
 
 
 class Coordinator:
@@ -90,6 +94,10 @@ class Coordinator:
         t = time.perf_counter()
         self.cpb = build_problem(net, self.settings)
         self.lp = make_solver(self.cpb, solver)
+        # the guide's solves have no plan to fall back on but its last prices: the
+        # fine LP's settings, with the clock as in an offline run only a guard
+        self.guide = (LongHorizonGuide(net, self.settings, self.lp.settings)
+                      if self.settings.guide_period else None)
         self.build_time_s = time.perf_counter() - t
         self.plan: Plan | None = None
         self._default = default_command(net)
@@ -99,12 +107,29 @@ class Coordinator:
     def horizon(self) -> int:
         return self.settings.horizon
 
+    @property
+    def forecast_steps(self) -> int:
+        """Steps of demand forecast a solve uses: the horizon, or the guide's if longer."""
+        return max(self.horizon, self.guide.horizon) if self.guide is not None else self.horizon
+
+    def _guide(self, state: PlantState, forecast: np.ndarray, values) -> tuple[float, str]:
+        """Re-solve the guide when due and price `values`' terminal state by it; (its solve time, status)."""
+        spent, status = 0.0, ""
+        if self.guide.due(state.step):
+            self.guide.update(lp_parameters(self.net, self.guide.cpb.layout, state, forecast, self.guide.horizon),
+                              state.step)
+            spent, status = self.guide.last.solve_time_s + self.guide.last.setup_time_s, self.guide.last.status
+        for name, value in self.guide.terminal_values(state.step).items():
+            setattr(values, name, value)
+        return spent, status
+
     def solve(self, state: PlantState, forecast: np.ndarray) -> tuple[Plan | None, StepStatus]:
         """Solve from `state`; returns the new plan (None on failure) and the status."""
         values = lp_parameters(self.net, self.cpb.layout, state, forecast, self.horizon)
+        guided = self._guide(state, forecast, values) if self.guide is not None else (0.0, "")
         res = self.lp.solve(values, self._time_limit(state.step))
         st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations,
-                        res.objective, res.method)
+                        res.objective, res.method, guide_time_s=guided[0], guide_status=guided[1])
         if not res.ok:
             return None, st
         # a plan has commands for its one-step stages; the longer ones only look ahead
@@ -190,7 +215,7 @@ def controller(coord: Coordinator, scenario: Scenario, observe: Observe | None =
     """
 
     def decide(state: PlantState) -> Decision:
-        forecast = demand_series(coord.net, scenario, state.step, coord.horizon)
+        forecast = demand_series(coord.net, scenario, state.step, coord.forecast_steps)
         if observe is not None:
             state, forecast = observe(state, forecast)
         return coord.step(state, forecast)

@@ -69,6 +69,20 @@ class LPParameters:
     # (S, R) EVs connected before step 0 still on a charger after step H + s, s < S
     # (the shortest charge); for the terminal clearance bound. None: none.
     on_charger_after: np.ndarray | None = None
+    # What a vehicle left at the horizon's end still costs, in vehicle-steps past
+    # its own last step: per layer (M,), buffer layer (O*D*G,) and queued EV layer
+    # (V,), and per EV layer (V,) for an EV connected inside the horizon but
+    # released at its end or later, from its release on.  None: the free-flow
+    # lower bounds (`terminal.terminal_costs`); the long-horizon guide's prices
+    # otherwise (`guide.LongHorizonGuide`).
+    terminal_n: np.ndarray | None = None
+    terminal_buffer: np.ndarray | None = None
+    terminal_queue: np.ndarray | None = None
+    terminal_release: np.ndarray | None = None
+
+
+TERMINAL_VALUES = {"terminal_n": "n", "terminal_buffer": "buffer", "terminal_queue": "queue",
+                   "terminal_release": "released_late"}
 
 
 @dataclass(eq=False)
@@ -82,6 +96,11 @@ class CoordinatorProblem:
     stage_sum: sp.csr_matrix  # (K, H) per-step demand and releases -> per stage (`stage_sums`), built once
     params: dict = field(default_factory=dict)
     vars: dict = field(default_factory=dict)
+    # the balance equalities of the states (n, buffer, queue), whose duals are the
+    # marginal values of a vehicle in each layer and stage (`guide.LongHorizonGuide`)
+    balances: dict = field(default_factory=dict)
+    # the free-flow terminal costs (`terminal.terminal_costs`): the terminal values' default
+    free_flow_terminal: dict = field(default_factory=dict)
 
     def set_parameters(self, values: LPParameters) -> None:
         for name, p in self.params.items():
@@ -90,6 +109,8 @@ class CoordinatorProblem:
                 value = self.no_send_bound
             if name == "on_charger_after" and value is None:
                 value = np.zeros(p.shape)
+            if name in TERMINAL_VALUES and value is None:
+                value = self.free_flow_terminal[TERMINAL_VALUES[name]]
             if name in ("demand", "release"):  # per step -> per stage
                 value = self.stage_sum @ np.asarray(value, dtype=float)
             p.value = np.asarray(value, dtype=float).reshape(p.shape)
@@ -178,6 +199,11 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         return cp.vstack([cp.reshape(init, (1, init.shape[0]), order="C"), state[:-1]])
 
     n_at = at_start(n, p["n0"])
+    # long stages as point queues (`ProblemSettings.coarse_model`): no free-flow bound
+    # (a vehicle may cross several regions in one stage), each region's outflow at
+    # most its capacity, and each crossing priced at its free-flow time instead
+    queues = (stages > 1) & (settings.coarse_model == "point-queue")
+    mfd_rows = np.nonzero(~queues)[0]
     buf_at = at_start(buf, p["buffer0"])
     que_at = at_start(que, p["queue0"])
     chg_at = at_start(chg, p["chargers0"])
@@ -197,9 +223,23 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     jam = net.rho_j * L
     fall = b_ts / (1.0 - net.alpha)
 
+    balances = {
+        "buffer": buf == buf_at + p["demand"] - adm,
+        # regional vehicle balance (eq. density_dyna, in vehicles)
+        "n": n
+        == n_at
+        + x @ T(lay.edge_in - lay.edge_out)
+        - ex @ T(lay.exit_to_layer)
+        - ch @ T(lay.ev_to_layer)
+        + adm @ T(lay.buffer_to_layer)
+        + released @ T(lay.ev_release_to_g0),
+        # charging stations: arrivals join the queue or a charger; Q(k+1) >= 0
+        "queue": que == que_at + ch - conn,
+    }
     cons = [
         # q_rd^l <= v_f rho_rd^l (the free-flow bound per layer; summed it gives q_hat <= v_f rho_hat)
-        out <= cp.multiply(n_at, dt * vf_ts_l[None, :]),
+        (out[mfd_rows] <= cp.multiply(n_at[mfd_rows], dt[mfd_rows] * vf_ts_l[None, :])) if queues.any()
+        else out <= cp.multiply(n_at, dt * vf_ts_l[None, :]),
         # what the plant can really send in step 0: each layer's proportional share of
         # its region's MFD outflow at the measured state (one speed per region); past
         # critical density the bounds above would let one layer take more than that
@@ -215,18 +255,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         adm @ T(lay.buffer_origin)
         <= dt * fall[net.origins][None, :]
         - cp.multiply(n_hat[:, net.origins], dt * (fall / jam)[net.origins][None, :]),
-        # pre-entry buffers
-        buf == buf_at + p["demand"] - adm,
-        # regional vehicle balance (eq. density_dyna, in vehicles)
-        n
-        == n_at
-        + x @ T(lay.edge_in - lay.edge_out)
-        - ex @ T(lay.exit_to_layer)
-        - ch @ T(lay.ev_to_layer)
-        + adm @ T(lay.buffer_to_layer)
-        + released @ T(lay.ev_release_to_g0),
-        # charging stations: arrivals join the queue or a charger; Q(k+1) >= 0
-        que == que_at + ch - conn,
+        *balances.values(),
         que @ T(lay.ev_region) <= np.broadcast_to(net.queue, (H, R)),
         chg == chg_at + conn @ T(lay.ev_region) - released @ T(lay.ev_region),
         chg <= np.broadcast_to(net.chargers, (H, R)),
@@ -243,13 +272,29 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     # each stage's state counts once per step of the stage
     w = stages.astype(float)
     in_system = w @ (cp.sum(n, axis=1) + cp.sum(buf, axis=1) + cp.sum(que, axis=1) + cp.sum(chg, axis=1))
+    if queues.any():
+        rows = np.nonzero(queues)[0]
+        cons.append(out[rows] @ T(lay.layer_region) <= dt[rows] * (net.q_c * L * ts)[None, :])
+        crossing = net.length_km / (net.v_free * ts)  # steps to cross each region at free flow
+        leave_cost = (lay.edge_out.T @ crossing[reg_of_layer]) if EDG else np.zeros(0)
+        exit_cost = crossing[net.destinations]
+        in_system = in_system + cp.sum(x[rows] @ leave_cost) + cp.sum(ex[rows] @ exit_cost)
     ev_cols = np.nonzero(np.tile(np.arange(G), O * D) >= 1)[0]
     unfulfilled = p["unfulfilled0"] + cp.sum(p["demand"][:, ev_cols]) - cp.sum(conn)
     start = stage_starts(stages)[:, None]
     tail = charging_tail(settings.horizon, taus, start)
-    if settings.terminal_cost:
-        term = terminal_costs(net, lay)
-        late = start + taus[None, :] >= settings.horizon  # released at step H or later
+    term = terminal_costs(net, lay)
+    late = start + taus[None, :] >= settings.horizon  # released at step H or later
+    if settings.terminal_cost and settings.guide_period:
+        # parameters, so that the long-horizon guide can price them (their default: `term`)
+        for name, state in TERMINAL_VALUES.items():
+            p[name] = cp.Parameter(term[state].shape, name=name)
+        in_system = (in_system + p["terminal_n"] @ n[H - 1] + p["terminal_buffer"] @ buf[H - 1]
+                     + p["terminal_queue"] @ que[H - 1]
+                     + p["terminal_release"] @ cp.sum(cp.multiply(late.astype(float), conn), axis=0))
+    elif settings.terminal_cost:
+        # constants without a guide: the LP's data, and so its solutions where it has
+        # several optima, stay those of the free-flow cost-to-go as measured
         tail = tail + late * term["released_late"][None, :]
         in_system = in_system + term["n"] @ n[H - 1] + term["buffer"] @ buf[H - 1] + term["queue"] @ que[H - 1]
     clearance = settings.terminal_clearance
@@ -306,6 +351,8 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         + settings.transfer_cost * cp.sum(x)
         + settings.held_release_weight * cp.sum(held)
     )
+    if settings.queue_cost:
+        objective = objective + settings.queue_cost * (w @ cp.sum(que, axis=1))
     if settings.strategy == "wdm":
         objective = objective + settings.wdm_buffer_weight * (w @ cp.sum(buf, axis=1))
     if settings.fulfilment == "hard":
@@ -314,4 +361,5 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         objective = objective + settings.weight(net) * unfulfilled
     problem = cp.Problem(cp.Minimize(objective), cons + nonneg)
     return CoordinatorProblem(net=net, settings=settings, layout=lay, problem=problem, params=p, vars=v,
-                              stage_sum=stage_sums(stages))
+                              stage_sum=stage_sums(stages), balances=balances,
+                              free_flow_terminal={k: term[k] for k in TERMINAL_VALUES.values()})

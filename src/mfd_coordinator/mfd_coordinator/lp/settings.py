@@ -29,6 +29,22 @@ class ProblemSettings:
     # `coarse_step` steps long (`stage_lengths`)
     fine_steps: int | None = None
     coarse_step: int = 1
+    # How a stage longer than one step moves vehicles: "mfd", as a step does (at
+    # most one region a stage, outflows bounded at the stage's start state), or
+    # "point-queue": no free-flow bound, so a vehicle may cross several regions in
+    # one stage, each region passing at most its capacity q_c L T_s a step (and
+    # the MFD's congested branch, the receiving and entry capacities as before),
+    # each crossing priced at its free-flow time.  Where a region is crossed in
+    # less than a stage, "mfd" holds every vehicle a whole stage in it (so its
+    # accumulation, and its congestion, grow with the stage); "point-queue"
+    # counts only what capacity holds back (the long-horizon guide's stages).
+    coarse_model: str = "mfd"
+    # The long-horizon guide (lp/guide.py): every `guide_period` steps a coarse LP
+    # of `guide_period`-step stages over `guide_horizon` steps is solved, and its
+    # marginal values price what is left at this LP's horizon end (docs/model.md
+    # §8.4).  0: no guide, the free-flow cost-to-go alone.
+    guide_period: int = 0
+    guide_horizon: int = 120
     # "penalty": rolling horizon, unfulfilled charging at the horizon's end costs
     # `unfulfilled_weight` vehicle-steps each; "hard": S^d(T) - S^c(T) = 0 (open loop).
     fulfilment: str = "penalty"
@@ -40,6 +56,10 @@ class ProblemSettings:
     # pointless back-and-forth moves. Small against the one vehicle-step that a
     # step in the network costs.
     transfer_cost: float = 1e-3
+    # A queued EV costs this many vehicle-steps per step on top of the one a step
+    # in the system costs: where a saturated bottleneck makes connecting now or
+    # later cost the same, the EV connects as soon as a charger is free.
+    queue_cost: float = 0.0
     # An EV due to leave its charger whose region has no room stays connected one
     # more step (the plant's rule, docs/model.md §6 / plant step 5a). In the LP
     # such a held release costs this many vehicle-steps per step: a last resort
@@ -72,6 +92,17 @@ class ProblemSettings:
             raise ValueError(f"fulfilment: 'penalty' or 'hard', got {self.fulfilment!r}")
         if self.fine_steps is not None and (not isinstance(self.fine_steps, (int, np.integer)) or self.fine_steps < 1):
             raise ValueError(f"fine_steps: must be a positive whole number of steps or None, got {self.fine_steps!r}")
+        if self.coarse_model not in ("mfd", "point-queue"):
+            raise ValueError(f"coarse_model: 'mfd' or 'point-queue', got {self.coarse_model!r}")
+        for name, least in (("guide_period", 0), ("guide_horizon", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name}: must be a whole number of steps >= {least}, got {value!r}")
+        if self.guide_period and not self.terminal_cost:
+            raise ValueError("guide_period: the guide prices the terminal cost-to-go, which terminal_cost=False "
+                             "turns off")
+        if not self.queue_cost >= 0:
+            raise ValueError(f"queue_cost: must be >= 0, got {self.queue_cost!r}")
         if not isinstance(self.coarse_step, (int, np.integer)) or self.coarse_step < 1:
             raise ValueError(f"coarse_step: must be a positive whole number of steps, got {self.coarse_step!r}")
         if isinstance(self.terminal_clearance, str) or not set(self.terminal_clearance) <= set(CLEARANCE):

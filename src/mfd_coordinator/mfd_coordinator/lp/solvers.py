@@ -7,7 +7,8 @@ values (cheap: docs/performance.md, Where the time goes) to get the conic data `
 * ``highs`` (default): the data are handed to HiGHS directly; singleton rows
   become column bounds, the matrix is passed once and kept, and each re-solve
   only changes bounds, so dual simplex starts from the previous optimal basis
-  (still dual feasible: the cost and the matrix never change);
+  (still dual feasible: the matrix never changes, and the cost only when the
+  long-horizon guide re-prices the terminal values, every few steps);
   when a warm start stalls (``warm_iteration_limit`` simplex iterations), the
   interior point finishes the solve with crossover, and its optimal basis
   seeds the next warm start; a start without a basis (the first solve, or
@@ -179,6 +180,9 @@ class SolveResult:
     setup_time_s: float = 0.0  # parameter application and data update
     iterations: int = 0
     values: dict = field(default_factory=dict)  # variable name -> array (H, ...)
+    # the equality rows' duals, d(optimum)/d(right-hand side) of cvxpy's stuffed
+    # A x = b (route highs, when `LPSolver.keep_duals`): `LPSolver.equality_dual`
+    row_duals: np.ndarray | None = None
     # how the solution was found: "warm simplex", "cold simplex", "interior point",
     # "interior point after warm stall" / "... after cold stall" (route highs),
     # or the route's solver
@@ -198,6 +202,7 @@ class LPSolver:
         self.settings = settings or SolverSettings()
         self._highs = None
         self._solved_once = False
+        self.keep_duals = False  # route highs: return the equality rows' duals (`equality_dual`)
         self._extract_structure()
 
     def forget_warm_start(self) -> None:
@@ -223,6 +228,11 @@ class LPSolver:
         data, _, inv = self.cpb.problem.get_problem_data(cp.CLARABEL)
         self._param_prob = data["param_prob"]
         stuffing = next(i for i in inv if type(i).__name__ == "InverseData" and hasattr(i, "minimize"))
+        # the zero cone's rows, constraint after constraint (cvxpy keeps the ids through the chain)
+        self._eq_rows, row = {}, 0
+        for con in inv[-1]["eq_constr"]:
+            self._eq_rows[con.id] = (row, con.shape)
+            row += con.size
         self._offsets = {}
         for name, var in self.cpb.vars.items():
             # a zero-size variable (no EV group, no boundary) is dropped by cvxpy: no offset
@@ -244,6 +254,18 @@ class LPSolver:
         self._keep = np.setdiff1d(np.arange(m), single)
         self._Ak = A[self._keep].tocsc()
         self._n = nv
+
+    def equality_dual(self, res: SolveResult, constraint) -> np.ndarray:
+        """d(optimum)/d(rhs) of an equality ``lhs == rhs`` of the problem, shaped like it, from `res`'s row duals.
+
+        cvxpy stuffs ``lhs == rhs`` as ``A x = b`` with b = rhs's constant part, so
+        the dual of b is that of the constraint's right-hand side.
+        """
+        if res.row_duals is None:
+            raise ValueError("equality_dual: the solve kept no duals (route highs with keep_duals)")
+        start, shape = self._eq_rows[constraint.id]
+        size = int(np.prod(shape))
+        return np.asarray(res.row_duals[start:start + size]).reshape(shape, order="F")
 
     def sizes(self) -> dict:
         return {
@@ -327,10 +349,15 @@ class LPSolver:
             lp.a_matrix_.index_ = self._Ak.indices
             lp.a_matrix_.value_ = self._Ak.data
             h.passModel(lp)
+            self._cost = np.array(data["c"], dtype=float)
             if warm:
                 self._highs = h
         else:
             h.changeColsBounds(self._n, np.arange(self._n, dtype=np.int32), lb, ub)
+            if not np.array_equal(self._cost, data["c"]):
+                # a new terminal pricing: the basis stays primal feasible, HiGHS repairs its dual
+                self._cost = np.array(data["c"], dtype=float)
+                h.changeColsCost(self._n, np.arange(self._n, dtype=np.int32), self._cost)
             h.changeRowsBounds(len(self._keep), np.arange(len(self._keep), dtype=np.int32), rl, ru)
         if not warm or (not self._solved_once and self.settings.first_solve == "ipm"):
             # "ipx", not "ipm": with the optional highspy-extras installed, "ipm"
@@ -385,7 +412,10 @@ class LPSolver:
         )
         if ok:
             self._solved_once = True
-            res.values = self._unpack(np.asarray(h.getSolution().col_value))
+            solution = h.getSolution()
+            res.values = self._unpack(np.asarray(solution.col_value))
+            if self.keep_duals:  # equality rows are never singletons: rows 0..z-1 are kept in place
+                res.row_duals = np.asarray(solution.row_dual)[: self._z]
             if seed_warm and h.getInfo().basis_validity == 1:
                 self._highs = h
         return res
