@@ -83,9 +83,10 @@ def test_the_duals_the_guide_reads_are_the_optimum_s_derivatives():
         assert again.ok
         # one vehicle more waiting at the start is one more on stage 0's right-hand side
         assert again.objective - res.objective == pytest.approx(dual[0, i], rel=1e-4, abs=1e-4)
+    lp.keep_duals = False
+    without = lp.solve(values)
     with pytest.raises(ValueError, match="keep_duals"):
-        lp.keep_duals = False
-        lp.equality_dual(lp.solve(values), cpb.balances["buffer"])
+        lp.equality_dual(without, cpb.balances["buffer"])
 
 
 def test_the_guide_prices_a_saturated_bottleneck_and_not_a_free_line():

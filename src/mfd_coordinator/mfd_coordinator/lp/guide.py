@@ -48,7 +48,6 @@ class LongHorizonGuide:
             # a charge shorter than a stage would start and end inside it, and the
             # chargers, counted at the stages' ends, would never see it
             raise ValueError(f"guide_period: {fine.guide_period} steps, longer than the shortest charge ({S} steps)")
-        self.net = net
         self.fine = fine
         self.settings = guide_settings(fine)
         self.cpb: CoordinatorProblem = build_problem(net, self.settings)
@@ -64,12 +63,15 @@ class LongHorizonGuide:
                              "released_late": ff["released_late"]}
         self.lp = LPSolver(self.cpb, solver)
         self.lp.keep_duals = True
-        self.period = fine.guide_period
         self.solved_at: int | None = None
         self._values: dict[str, np.ndarray] | None = None  # name -> (stages, size): cost-to-go after each stage end
         self.solves = 0
         self.failures = 0
         self.last = None  # the last solve's `SolveResult`
+
+    @property
+    def period(self) -> int:
+        return self.fine.guide_period
 
     @property
     def horizon(self) -> int:

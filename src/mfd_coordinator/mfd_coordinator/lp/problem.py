@@ -199,11 +199,6 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         return cp.vstack([cp.reshape(init, (1, init.shape[0]), order="C"), state[:-1]])
 
     n_at = at_start(n, p["n0"])
-    # long stages as point queues (`ProblemSettings.coarse_model`): no free-flow bound
-    # (a vehicle may cross several regions in one stage), each region's outflow at
-    # most its capacity, and each crossing priced at its free-flow time instead
-    queues = (stages > 1) & (settings.coarse_model == "point-queue")
-    mfd_rows = np.nonzero(~queues)[0]
     buf_at = at_start(buf, p["buffer0"])
     que_at = at_start(que, p["queue0"])
     chg_at = at_start(chg, p["chargers0"])
@@ -223,6 +218,16 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
     jam = net.rho_j * L
     fall = b_ts / (1.0 - net.alpha)
 
+    # q_rd^l <= v_f rho_rd^l (the free-flow bound per layer; summed it gives q_hat <= v_f rho_hat),
+    # except on long stages as point queues (`ProblemSettings.coarse_model`): there a
+    # vehicle may cross several regions in one stage, each region's outflow is at most
+    # its capacity, and each crossing is priced at its free-flow time instead (below)
+    queues = (stages > 1) & (settings.coarse_model == "point-queue")
+    if queues.any():
+        mfd = np.nonzero(~queues)[0]
+        free_flow = out[mfd] <= cp.multiply(n_at[mfd], dt[mfd] * vf_ts_l[None, :])
+    else:
+        free_flow = out <= cp.multiply(n_at, dt * vf_ts_l[None, :])
     balances = {
         "buffer": buf == buf_at + p["demand"] - adm,
         # regional vehicle balance (eq. density_dyna, in vehicles)
@@ -237,9 +242,7 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         "queue": que == que_at + ch - conn,
     }
     cons = [
-        # q_rd^l <= v_f rho_rd^l (the free-flow bound per layer; summed it gives q_hat <= v_f rho_hat)
-        (out[mfd_rows] <= cp.multiply(n_at[mfd_rows], dt[mfd_rows] * vf_ts_l[None, :])) if queues.any()
-        else out <= cp.multiply(n_at, dt * vf_ts_l[None, :]),
+        free_flow,
         # what the plant can really send in step 0: each layer's proportional share of
         # its region's MFD outflow at the measured state (one speed per region); past
         # critical density the bounds above would let one layer take more than that
