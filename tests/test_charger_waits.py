@@ -3,15 +3,20 @@
 Hand-computed cases for the count, and a run on a line whose middle region is a
 saturated bottleneck (the case the column exists for: a plan that keeps
 postponing a connection so that the release falls beyond its horizon), where
-the row, the saved trajectory and the plant's records must agree.
+the row, the saved trajectory and the plant's records must agree, and where
+the coordinator's station hold limit bounds the column.
 """
+
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from mfd_bags.evaluate import recorded_config
 from mfd_coordinator.config import CoordinatorConfig
 from mfd_experiments.outputs import metrics_from_trajectory
 from mfd_experiments.run import RunSpec, execute_run
+from mfd_model.command import connecting_at, default_command
 from mfd_model.metrics import longest_wait_beside_free_chargers
 from mfd_model.network import network_from_dict
 from netfactory import line_dict
@@ -69,9 +74,63 @@ def test_a_queue_cost_makes_sp_connect_beside_free_chargers_on_a_saturated_bottl
     # EVs queued beside free chargers); with it they connect as soon as a charger is free
     waits = {}
     for cost in (0.0, 0.3):
-        out = execute_run(bottleneck, RunSpec("s", CoordinatorConfig().replace(strategy="sp", queue_cost=cost)))
+        config = CoordinatorConfig().replace(strategy="sp", queue_cost=cost, station_hold_limit=None)
+        out = execute_run(bottleneck, RunSpec("s", config))
         assert out.row["all_exited"]
         waits[cost] = out.row["max_wait_beside_free_chargers_steps"], out.row["avg_total_min"]
     assert waits[0.0][0] > 50
     assert waits[0.3][0] <= 10
     assert waits[0.3][1] <= 1.01 * waits[0.0][1]  # and no worse in total time
+
+
+@pytest.mark.parametrize("limit, most", [(None, None), (10, 10), (3, 3), (0, 0)])
+def test_the_hold_limit_bounds_how_long_sp_keeps_evs_beside_free_chargers_on_a_saturated_bottleneck(
+        bottleneck, limit, most):
+    out = execute_run(bottleneck, RunSpec("s", CoordinatorConfig().replace(strategy="sp", station_hold_limit=limit)))
+    row = out.row
+    assert row["all_exited"]
+    assert row["conservation_max_rel_error"] < 1e-9
+    if most is None:  # the LP alone postpones the connections for most of the run
+        assert row["max_wait_beside_free_chargers_steps"] > 50
+    else:
+        assert row["max_wait_beside_free_chargers_steps"] == most
+
+
+def test_a_command_connecting_at_a_station_changes_only_its_station_shares(bottleneck):
+    cmd = default_command(bottleneck)
+    cmd.queue_release[:] = 0.25
+    cmd.connect[:] = 0.5
+    out = connecting_at(cmd, np.array([False, True, False]))
+    assert out is not cmd
+    np.testing.assert_array_equal(out.queue_release[1], 1.0)
+    np.testing.assert_array_equal(out.connect[1], 1.0)
+    np.testing.assert_array_equal(out.queue_release[[0, 2]], 0.25)
+    np.testing.assert_array_equal(out.connect[[0, 2]], 0.5)
+    np.testing.assert_array_equal(cmd.connect, 0.5)  # the plan's own command stays as planned
+    for name in ("admission", "route", "charge", "exit"):
+        np.testing.assert_array_equal(getattr(out, name), getattr(cmd, name))
+    assert connecting_at(cmd, np.zeros(3, dtype=bool)) is cmd
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, True, "10"])
+def test_a_hold_limit_that_is_not_a_whole_number_of_steps_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match="station_hold_limit"):
+        CoordinatorConfig(station_hold_limit=bad)
+    with pytest.raises(ValueError, match="station_hold_limit"):
+        CoordinatorConfig.from_dict({"station_hold_limit": bad})
+
+
+@pytest.mark.parametrize("limit", [None, 0, 7])
+def test_the_hold_limit_travels_in_the_configuration_json(limit):
+    text = CoordinatorConfig(station_hold_limit=limit).to_json()
+    assert CoordinatorConfig.from_json(text).station_hold_limit == limit
+    assert CoordinatorConfig().station_hold_limit == 10
+
+
+def test_a_bag_recorded_before_the_hold_limit_replays_without_one():
+    older = CoordinatorConfig().as_dict()
+    del older["station_hold_limit"]
+    assert recorded_config(SimpleNamespace(config=older, commands={})).station_hold_limit is None
+    assert recorded_config(SimpleNamespace(config=None, commands={})).station_hold_limit is None
+    now = CoordinatorConfig().as_dict()
+    assert recorded_config(SimpleNamespace(config=now, commands={})).station_hold_limit == 10

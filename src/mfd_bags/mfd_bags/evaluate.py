@@ -200,15 +200,18 @@ def recorded_config(run: RecordedRun) -> CoordinatorConfig:
 
     The coordinator's own record of it when the bag holds one; else (a bag of
     an older coordinator) the defaults with the strategy and horizon the
-    recorded commands name.  Raises ValueError naming a setting the record
-    gets wrong.
+    recorded commands name.  A record without `station_hold_limit`, or no
+    record, was made before coordinators had one: no limit.  Raises ValueError naming a
+    setting the record gets wrong.
     """
     if run.config is not None:
-        return CoordinatorConfig.from_dict(run.config)
+        given = run.config if not isinstance(run.config, dict) else {"station_hold_limit": None, **run.config}
+        return CoordinatorConfig.from_dict(given)
     first = next(iter(run.commands.values()), None)
+    older = CoordinatorConfig(station_hold_limit=None)
     if first is None:
-        return CoordinatorConfig()
-    return CoordinatorConfig().replace(strategy=first.strategy, horizon=first.horizon)
+        return older
+    return older.replace(strategy=first.strategy, horizon=first.horizon)
 
 
 def rerun_coordinator(net: Network, run: RecordedRun, config: CoordinatorConfig | None = None,

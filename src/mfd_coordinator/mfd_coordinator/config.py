@@ -23,13 +23,14 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from mfd_coordinator.coordinator import OPEN_LOOP_SOLVER, Coordinator
+from mfd_coordinator.coordinator import OPEN_LOOP_SOLVER, STATION_HOLD_LIMIT, Coordinator, checked_hold_limit
 from mfd_coordinator.lp.plan import EXECUTIONS
 from mfd_coordinator.lp.settings import CLEARANCE, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import CROSSOVER, EDGE_WEIGHTS, ROUTES, SolverSettings
 from mfd_model.network import Network
 
 SECTIONS = {"problem": ProblemSettings, "solver": SolverSettings}
+TOP_LEVEL = ("control_period", "execution", "station_hold_limit")  # CoordinatorConfig's own settings
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,8 @@ class CoordinatorConfig:
     control_period: int | None = 1
     # the basis of a held plan's later steps (`lp/plan.py`): the states the plan predicted, or the measured ones
     execution: str = "predicted"
+    # the most consecutive steps a station keeps EVs beside free chargers (`Coordinator`); None: no limit
+    station_hold_limit: int | None = STATION_HOLD_LIMIT
 
     def __post_init__(self):
         if not isinstance(self.problem, ProblemSettings):
@@ -56,6 +59,7 @@ class CoordinatorConfig:
                                  "one-step stages (problem.fine_steps): a held plan executes only one-step stages")
         if self.execution not in EXECUTIONS:
             raise ValueError(f"execution: {self.execution!r} (one of {', '.join(EXECUTIONS)})")
+        checked_hold_limit(self.station_hold_limit)
 
     @property
     def strategy(self) -> str:
@@ -95,7 +99,8 @@ class CoordinatorConfig:
 
     def coordinator(self, net: Network, **kw) -> Coordinator:
         """A new coordinator of `net` with this configuration (`kw`: `Coordinator`'s other arguments)."""
-        return Coordinator(net, self.problem, self.solver, self.control_period, self.execution, **kw)
+        return Coordinator(net, self.problem, self.solver, self.control_period, self.execution,
+                           station_hold_limit=self.station_hold_limit, **kw)
 
     # -- JSON ----------------------------------------------------------------------------------
 
@@ -104,7 +109,8 @@ class CoordinatorConfig:
             return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
 
         return {"problem": plain(self.problem), "solver": plain(self.solver),
-                "control_period": self.control_period, "execution": self.execution}
+                "control_period": self.control_period, "execution": self.execution,
+                "station_hold_limit": self.station_hold_limit}
 
     def to_json(self) -> str:
         return json.dumps(self.as_dict(), sort_keys=True)
@@ -118,9 +124,9 @@ class CoordinatorConfig:
         """
         if not isinstance(data, dict):
             raise ValueError(f"coordinator config: expected a JSON object, got {type(data).__name__}")
-        unknown = sorted(set(data) - {"problem", "solver", "control_period", "execution"})
+        unknown = sorted(set(data) - {"problem", "solver", *TOP_LEVEL})
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown setting (problem, solver, control_period, execution)")
+            raise ValueError(f"{unknown[0]}: unknown setting (problem, solver, {', '.join(TOP_LEVEL)})")
         parts = {}
         for section, klass in SECTIONS.items():
             given = data.get(section, {})
@@ -129,7 +135,7 @@ class CoordinatorConfig:
             parts[section] = _settings(klass, given, section)
         top = {}
         hints = typing.get_type_hints(cls)
-        for name in ("control_period", "execution"):
+        for name in TOP_LEVEL:
             if name in data:
                 top[name] = _typed(name, data[name], hints[name])
         try:
@@ -234,6 +240,9 @@ SETTINGS = (
             f"cost-to-go, from {', '.join(CLEARANCE)}"),
     Setting("queue_cost", "problem", "queue_cost", "vehicle-steps a queued EV costs per step on top of its time "
             "(connect as soon as a charger is free where connecting later costs the same)", minimum=0),
+    Setting("station_hold_limit", "", "station_hold_limit", "the most consecutive steps a station keeps "
+            "EVs queued beside free chargers before it connects them (-1: no limit, the LP decides)",
+            minimum=-1, none=-1),
     Setting("guide_period", "problem", "guide_period", "re-solve the long-horizon guide every this many steps, "
             "in stages of this many steps, and price the horizon's end by its marginal values (0: no guide; "
             "docs/model.md §8.4)", minimum=0),

@@ -29,12 +29,25 @@ from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
 from mfd_coordinator.lp.problem import CoordinatorProblem, build_problem
 from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
-from mfd_model.command import default_command
+from mfd_model.command import connecting_at, default_command
 from mfd_model.demand import demand_series
-from mfd_model.metrics import RunMetrics
+from mfd_model.metrics import RunMetrics, stations_idle
 from mfd_model.network import Network, Scenario
 from mfd_model.runner import Decision, RunTrace
 from mfd_model.state import PlantState, StepRecord
+
+# The most consecutive steps a station keeps EVs queued beside free chargers of its
+# own: the LP may use a station as an internal buffer (the paper's remark), but its
+# free-flow cost-to-go also postpones connections only because the horizon ends, for
+# 100 steps and more (docs/model.md §8.5); the bound the product promises.
+STATION_HOLD_LIMIT = 10
+
+
+def checked_hold_limit(limit):
+    """`limit` if it is a whole number of steps >= 0 or None; else ValueError naming it."""
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 0):
+        raise ValueError(f"station_hold_limit: a whole number of steps >= 0 or None, got {limit!r}")
+    return limit
 
 
 @dataclass
@@ -64,8 +77,10 @@ class Coordinator:
     the basis of a held plan's shares (`lp/plan.py`), its predicted states or
     the measured ones.  `make_solver(problem, solver)` builds what solves
     the LP: `LPSolver`, or anything with its `solve` (fault injection passes
-    a failing one).  `step(state, forecast)` is what a control loop calls
-    every step.
+    a failing one).  `station_hold_limit`: the most consecutive steps a
+    station keeps EVs queued beside free chargers of its own before the
+    command connects as many as they take (None: no limit; docs/model.md
+    §8.5).  `step(state, forecast)` is what a control loop calls every step.
     """
 
     def __init__(
@@ -76,6 +91,7 @@ class Coordinator:
         control_period: int | None = 1,
         execution: str = "predicted",
         make_solver: Callable[[CoordinatorProblem, SolverSettings | None], LPSolver] = LPSolver,
+        station_hold_limit: int | None = STATION_HOLD_LIMIT,
     ):
         self.net = net
         self.settings = problem or ProblemSettings()
@@ -91,6 +107,7 @@ class Coordinator:
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
         self.execution = execution
+        self.station_hold_limit = checked_hold_limit(station_hold_limit)
         t = time.perf_counter()
         self.cpb = build_problem(net, self.settings)
         self.lp = make_solver(self.cpb, solver)
@@ -102,6 +119,9 @@ class Coordinator:
         self.plan: Plan | None = None
         self._default = default_command(net)
         self._last_solve_step: int | None = None
+        # consecutive measured states in which each station held EVs beside a free charger
+        self._idle_run = np.zeros(net.n_regions, dtype=int)
+        self._connect_now = np.zeros(net.n_regions, dtype=bool)
 
     @property
     def horizon(self) -> int:
@@ -174,14 +194,31 @@ class Coordinator:
             return None
         return Decision(held, StepStatus(state.step, source, predicted=self.plan.predicted_at(state.step)))
 
+    def _count_station_holds(self, state: PlantState) -> None:
+        """Count each station's run of states with EVs queued beside a free charger; mark those at the limit."""
+        limit = self.station_hold_limit
+        if limit is None:
+            return
+        idle = stations_idle(state.queue.sum(axis=(1, 2)), state.release.sum(axis=(1, 2, 3)), self.net.chargers)
+        self._idle_run = np.where(idle, self._idle_run + 1, 0)
+        self._connect_now = self._idle_run >= limit  # all of them at 0
+
     def step(self, state: PlantState, forecast: np.ndarray) -> Decision:
         """This step's command and its `StepStatus` (a new plan's first step, a held plan's, a fallback).
 
         `forecast`: the demand from `state.step` over the horizon
         (`mfd_model.demand.demand_series`).  Solver failure never raises: the
         previous plan's next step while it lasts ("fallback-plan"), then the
-        default command ("default").
+        default command ("default").  A station that has held EVs beside free
+        chargers for `station_hold_limit` steps connects as many as they take,
+        whatever the command's source.
         """
+        self._count_station_holds(state)
+        decision = self._decide(state, forecast)
+        decision.command = connecting_at(decision.command, self._connect_now)
+        return decision
+
+    def _decide(self, state: PlantState, forecast: np.ndarray) -> Decision:
         if not self._due(state.step):
             held = self._held(state, "plan")
             if held is not None:

@@ -111,6 +111,20 @@ def default_command(net: Network) -> PlantCommand:
     )
 
 
+def connecting_at(cmd: PlantCommand, stations: np.ndarray) -> PlantCommand:
+    """`cmd` with the given stations ((R,) bool) releasing their whole queue and connecting every arrival.
+
+    The plant then connects at those stations as many EVs as their free chargers
+    take, queued ones first; the other shares are unchanged.
+    """
+    if not np.any(stations):
+        return cmd
+    out = cmd.copy()
+    out.queue_release[stations] = 1.0
+    out.connect[stations] = 1.0
+    return out
+
+
 def validate_command(net: Network, cmd: PlantCommand) -> None:
     """Raise ValueError naming the field if `cmd` cannot be applied to `net`."""
     for name, shape in command_shapes(net).items():

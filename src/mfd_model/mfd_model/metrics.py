@@ -74,6 +74,15 @@ def summarise(net: Network, records: list[StepRecord]) -> RunMetrics:
 IDLE_EPS = 1e-6
 
 
+def stations_idle(queue, charging, chargers) -> np.ndarray:
+    """Which stations hold queued EVs beside a free charger of their own: (..., R) bool.
+
+    `queue`, `charging`: (..., R) EVs queued and on chargers; `chargers`: (R,).
+    """
+    free = np.asarray(chargers, dtype=float) - np.asarray(charging, dtype=float)
+    return np.minimum(np.asarray(queue, dtype=float), free) > IDLE_EPS
+
+
 def longest_wait_beside_free_chargers(queue, charging, chargers) -> int:
     """The longest run of consecutive steps in which some station held queued EVs and had a charger free.
 
@@ -81,13 +90,13 @@ def longest_wait_beside_free_chargers(queue, charging, chargers) -> int:
     `chargers`: (R,) each station's chargers.  A queued EV can use only its own
     region's chargers, so each station is judged alone.  A well-posed coordinator
     keeps this near 0: the plant connects only as commanded, so a long run means
-    the plan keeps postponing a connection it could make now.
+    the plan keeps postponing a connection it could make now (the coordinator
+    bounds it by its `station_hold_limit`).
     """
     q = np.asarray(queue, dtype=float)
     if q.size == 0:
         return 0
-    free = np.asarray(chargers, dtype=float)[None, :] - np.asarray(charging, dtype=float)
-    idle = np.minimum(q, free) > IDLE_EPS
+    idle = stations_idle(q, charging, chargers)
     longest = 0
     run = np.zeros(idle.shape[1], dtype=int)
     for row in idle:
