@@ -1,6 +1,8 @@
 """MFD calibration from SUMO: the triangular fit, the capacities of entries and boundaries, the cut rule, and a
 network file load_network accepts."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -23,6 +25,7 @@ from mfd_sim.sumo.calibration import (  # noqa: E402
     gridlocked,
     loading_network,
     loading_phase,
+    loading_split,
     saturated_capacity,
     write_network_yaml,
 )
@@ -219,6 +222,26 @@ def test_origin_heavy_loading_gives_the_origins_their_weight():
     assert LoadingLevel.of((2, 8)).label == "x2 o8" and LoadingLevel.of(2).name == "level_2"
 
 
+def test_neighbours_loading_sends_every_trip_over_exactly_one_boundary():
+    net = small_net()  # 2 x 2: every region has two neighbours, origins 1 and 4
+    od = loading_split(net, origin_weight=4.0, pattern="neighbours")
+    assert od.sum() == pytest.approx(1.0)
+    assert od.sum(axis=1).tolist() == pytest.approx([0.4, 0.1, 0.1, 0.4])  # the rows keep the origins' weight
+    # region 1 (index 0) neighbours 2 and 3, never itself nor the diagonal 4: a 2 x 2 grid's hand count
+    assert od[0].tolist() == pytest.approx([0.0, 0.2, 0.2, 0.0])
+    hops = np.zeros_like(od, dtype=bool)
+    hops[net.edges[:, 0], net.edges[:, 1]] = True
+    assert np.all(od[~hops] == 0) and np.all(od[hops] > 0)
+    sc = loading_network(net, "short", pattern="neighbours").scenario("short")
+    assert np.allclose(sc.od_split, hops / hops.sum())  # weight 1: every trip alike
+    level = LoadingLevel.of((3, 1, "neighbours"))
+    assert (level.label, level.name) == ("x3 nb", "level_3_nb")
+    assert (LoadingLevel.of((3, 2, "spread")).label, LoadingLevel.of(3).name) == ("x3 o2", "level_3")
+    islands = dataclasses.replace(net, edges=net.edges[:0])
+    with pytest.raises(ConfigError, match=r"levels: a neighbours level .* regions \[1, 2, 3, 4\] share none"):
+        loading_split(islands, pattern="neighbours")
+
+
 def test_bad_levels_and_window_name_the_field(tmp_path):
     with pytest.raises(ConfigError, match="levels"):
         calibrate(small_net(), "short", tmp_path, levels=(0.0,))
@@ -228,6 +251,8 @@ def test_bad_levels_and_window_name_the_field(tmp_path):
         calibrate(small_net(), "short", tmp_path, levels=((2.0, -1.0),))
     with pytest.raises(ConfigError, match="levels: a level is given twice"):
         calibrate(small_net(), "short", tmp_path, levels=(2.0, (2.0, 1.0)))
+    with pytest.raises(ConfigError, match="levels: a level's pattern must be one of spread, neighbours"):
+        calibrate(small_net(), "short", tmp_path, levels=((2.0, 1.0, "ring"),))
     with pytest.raises(ConfigError, match="cut_windows"):
         calibrate(small_net(), "short", tmp_path, levels=(1.0,), cut_windows=-1)
 

@@ -10,7 +10,7 @@ import yaml
 pytest.importorskip("libsumo")
 
 from mfd_experiments.outputs import COLUMNS  # noqa: E402
-from mfd_experiments.sumo_cli import main  # noqa: E402
+from mfd_experiments.sumo_cli import build_parser, main  # noqa: E402
 from mfd_experiments.sumo_figures import peak_step  # noqa: E402
 from sumo_cases import small_net_dict  # noqa: E402
 
@@ -60,6 +60,16 @@ def test_bad_options_name_the_option(tmp_path, network_file, capsys):
     assert main(["--network", str(network_file), "--block", "1", "--scenarios", "short", "--out",
                  str(tmp_path)]) == 2
     assert "layout.block" in capsys.readouterr().err
+
+
+def test_calibration_levels_parse_multiples_weights_and_patterns(tmp_path, network_file, capsys):
+    args = build_parser().parse_args(["--calibrate", "1, 4:16,3:1:neighbours", "--out", str(tmp_path)])
+    assert args.calibrate == [1.0, (4.0, 16.0), (3.0, 1.0, "neighbours")]
+    for bad, why in (("3:1:ring", "pattern must be one of spread, neighbours"), ("2:-1", "positive"),
+                     ("x", "not a number"), (",", "at least one level"), ("1:2:3:4", "positive")):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["--calibrate", bad])
+        assert why in capsys.readouterr().err, bad
 
 
 def test_calibration_steps_cut_every_calibration_run(tmp_path, network_file, capsys):

@@ -68,7 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="first fit an MFD per region from uncontrolled SUMO runs at these multiples of the first "
                     "scenario's demand, spread over every region (e.g. 1,2,3,4); S:W: S x the demand with each of "
                     "the scenario's origins sending W x what another region sends, which saturates the entries "
-                    "(e.g. 4:16); then run on the fitted network file.  --jobs runs the levels side by side")
+                    "(e.g. 4:16); S:W:neighbours: the trips go to the neighbouring regions only, which saturates the "
+                    "boundaries (e.g. 3:1:neighbours); then run on the fitted network file.  --jobs runs the levels "
+                    "side by side")
     ap.add_argument("--calibration-steps", type=positive_int, metavar="K",
                     help="stop every calibration run after K steps (default: when every vehicle has exited, at most "
                     "max_run_min); past capacity a jammed SUMO run costs seconds per step, and the windows after the "
@@ -113,14 +115,27 @@ def _teleport(text: str) -> float:
 
 
 def _levels(text: str) -> list:
-    """Demand multiples S (spread evenly) and S:W pairs (origins weighted W), comma-separated."""
-    try:
-        items = [[float(v) for v in x.split(":")] for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers or S:W pairs: {text!r}") from None
-    if not items or any(len(x) > 2 or not all(v > 0 for v in x) for x in items):
-        raise argparse.ArgumentTypeError(f"need positive demand multiples S or S:W pairs, got {text!r}")
-    return [x[0] if len(x) == 1 else tuple(x) for x in items]
+    """Demand multiples S (spread evenly), S:W pairs (origins weighted W) and S:W:P (trips by pattern P)."""
+    from mfd_sim.sumo.calibration import PATTERNS  # imports SUMO, which --help does not need
+
+    items = []
+    for x in (x.strip() for x in text.split(",")):
+        if not x:
+            continue
+        fields = x.split(":")
+        pattern = fields.pop() if len(fields) == 3 else None
+        try:
+            numbers = [float(v) for v in fields]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number or an S:W pair in {x!r} of {text!r}") from None
+        if len(numbers) > 2 or not all(v > 0 for v in numbers):
+            raise argparse.ArgumentTypeError(f"need positive demand multiples S, S:W pairs or S:W:P, got {x!r}")
+        if pattern is not None and pattern not in PATTERNS:
+            raise argparse.ArgumentTypeError(f"{x!r}: the pattern must be one of {', '.join(PATTERNS)}")
+        items.append(numbers[0] if len(numbers) == 1 else (*numbers, pattern) if pattern else tuple(numbers))
+    if not items:
+        raise argparse.ArgumentTypeError(f"need at least one level, got {text!r}")
+    return items
 
 
 def main(argv: list[str] | None = None) -> int:

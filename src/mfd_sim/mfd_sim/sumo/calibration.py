@@ -76,39 +76,52 @@ GRIDLOCK_MIN = 30.0  # at the network's outflow its vehicles would take this lon
 STEADY_SHARE = 0.02  # a region's accumulation changing by less than this per window is neither rising nor falling
 
 B_ENTRY, B_BOUNDARY, B_OBSERVED, B_SOURCE = "entry capacity", "boundary capacity", "observed flow", "source"
+PATTERNS = ("spread", "neighbours")  # where a loading level's trips go (`loading_split`)
+PATTERN_TAG = {"neighbours": "nb"}  # in a level's label and name; none for "spread"
 
 
 @dataclass(frozen=True)
 class LoadingLevel:
-    """`scale` x the scenario's demand, each of the scenario's origins sending `origin_weight` x another region's."""
+    """`scale` x the scenario's demand, each of the scenario's origins sending `origin_weight` x another region's.
+
+    `pattern`: where the trips go (`loading_split`): "spread", to every region alike, or
+    "neighbours", to the regions sharing a boundary with the origin only.
+    """
 
     scale: float
     origin_weight: float = 1.0
+    pattern: str = "spread"
 
     def __post_init__(self):
         if not (isinstance(self.scale, (int, float)) and self.scale > 0):
             raise ConfigError(f"levels: a level's scale must be a positive demand multiple, got {self.scale!r}")
         if not (isinstance(self.origin_weight, (int, float)) and self.origin_weight > 0):
             raise ConfigError(f"levels: a level's origin_weight must be positive, got {self.origin_weight!r}")
+        if self.pattern not in PATTERNS:
+            raise ConfigError(f"levels: a level's pattern must be one of {', '.join(PATTERNS)}, "
+                              f"got {self.pattern!r}")
 
     @classmethod
     def of(cls, item) -> "LoadingLevel":
-        """A level from a number (demand spread evenly), a (scale, origin_weight) pair or a level."""
+        """A level from a number (demand spread evenly), a (scale, origin_weight[, pattern]) tuple or a level."""
         if isinstance(item, cls):
             return item
-        if isinstance(item, (tuple, list)) and len(item) == 2:
+        if isinstance(item, (tuple, list)) and len(item) in (2, 3):
             return cls(*item)
         if isinstance(item, (int, float)) and not isinstance(item, bool):
             return cls(item)
-        raise ConfigError(f"levels: need a demand multiple or a (scale, origin_weight) pair, got {item!r}")
+        raise ConfigError("levels: need a demand multiple or a (scale, origin_weight) pair or (scale, "
+                          f"origin_weight, pattern) triple, got {item!r}")
 
     @property
     def label(self) -> str:
-        return f"x{self.scale:g}" if self.origin_weight == 1 else f"x{self.scale:g} o{self.origin_weight:g}"
+        base = f"x{self.scale:g}" if self.origin_weight == 1 else f"x{self.scale:g} o{self.origin_weight:g}"
+        return base if self.pattern == "spread" else f"{base} {PATTERN_TAG[self.pattern]}"
 
     @property
     def name(self) -> str:
-        return f"level_{self.scale:g}" if self.origin_weight == 1 else f"level_{self.scale:g}_o{self.origin_weight:g}"
+        base = f"level_{self.scale:g}" if self.origin_weight == 1 else f"level_{self.scale:g}_o{self.origin_weight:g}"
+        return base if self.pattern == "spread" else f"{base}_{PATTERN_TAG[self.pattern]}"
 
 
 @dataclass
@@ -187,24 +200,51 @@ def spread_command(net: Network) -> PlantCommand:
     return cmd
 
 
-def loading_network(net: Network, scenario: str | None, origin_weight: float = 1.0) -> Network:
-    """`net` with every region an origin and a destination, the scenario's demand spread over them.
+def loading_network(net: Network, scenario: str | None, origin_weight: float = 1.0,
+                    pattern: str = "spread") -> Network:
+    """`net` with every region an origin and a destination, the scenario's demand split by `loading_split`.
 
     The MFD is a property of a region: to measure it, every region must be loaded up to
     congestion, which the case's own O-D pairs do not do (the default case's region 13 is
     on no shortest path between them).  An entry's capacity is only seen where more wants
     to enter than it takes: `origin_weight` > 1 gives each of `net`'s origins that many
-    times the demand of another region, destinations still spread evenly.
+    times the demand of another region.  A boundary's likewise: `pattern` "neighbours"
+    sends every trip over exactly one boundary.
     """
-    R = net.n_regions
     sc = net.scenario(scenario)
-    every = np.arange(R)
-    rows = np.ones(R)
-    rows[net.origins] = origin_weight
-    od = np.repeat((rows / (rows.sum() * R))[:, None], R, axis=1)
-    spread = dataclasses.replace(sc, od_split=od)
+    every = np.arange(net.n_regions)
+    spread = dataclasses.replace(sc, od_split=loading_split(net, origin_weight, pattern))
     return dataclasses.replace(net, origins=every, destinations=every, scenarios={sc.name: spread},
                                default_scenario=sc.name)
+
+
+def loading_split(net: Network, origin_weight: float = 1.0, pattern: str = "spread") -> np.ndarray:
+    """(R, R) O-D split of a loading level over every region of `net`; it sums to 1.
+
+    Each region's row is its share of the demand: `origin_weight` for `net`'s origins, 1
+    for the others.  "spread" splits a row evenly over every region (itself included);
+    "neighbours" evenly over the regions it shares a boundary with (`net.edges`), so that
+    every trip crosses exactly one boundary.  A spread level loads the regions, and a
+    boundary there carries only the trips that happen to cross it on the way, below
+    what it could take: its flow is an observed flow, a lower bound of its capacity.  A
+    capacity is only seen where more wants to cross than it takes; at a high enough
+    multiple the neighbours' trips queue the boundaries.
+    """
+    if pattern not in PATTERNS:
+        raise ConfigError(f"levels: a level's pattern must be one of {', '.join(PATTERNS)}, got {pattern!r}")
+    R = net.n_regions
+    rows = np.ones(R)
+    rows[net.origins] = origin_weight
+    if pattern == "spread":
+        to = np.ones((R, R))
+    else:
+        to = np.zeros((R, R))
+        to[net.edges[:, 0], net.edges[:, 1]] = 1.0
+        lonely = [net.region_ids[r] for r in range(R) if not to[r].any()]
+        if lonely:
+            raise ConfigError(f"levels: a neighbours level needs every region to share a boundary with another; "
+                              f"regions {lonely} share none")
+    return rows[:, None] * to / to.sum(axis=1, keepdims=True) / rows.sum()
 
 
 def with_boundary_data(scn: SumoScenario, output: str = "boundaries.xml") -> tuple[SumoScenario, Path]:
@@ -266,7 +306,7 @@ def measure_level(net: Network, scenario: str | None, directory: str | Path, lay
                   cut_windows: int = CUT_WINDOWS) -> LevelRun:
     """One uncontrolled SUMO run at `level`, to its end, `max_steps`, or the cut rule (`gridlocked`)."""
     level = LoadingLevel.of(level)
-    net = loading_network(net, scenario, level.origin_weight)
+    net = loading_network(net, scenario, level.origin_weight, level.pattern)
     scn, queue_file = with_boundary_data(build_scenario(net, None, directory, layout, seed=seed,
                                                         demand_scale=level.scale))
     t0 = time.perf_counter()
