@@ -10,7 +10,7 @@ import yaml
 pytest.importorskip("libsumo")
 
 from mfd_experiments.outputs import COLUMNS  # noqa: E402
-from mfd_experiments.sumo_cli import build_parser, main  # noqa: E402
+from mfd_experiments.sumo_cli import build_parser, config_text, main  # noqa: E402
 from mfd_experiments.sumo_figures import peak_step  # noqa: E402
 from sumo_cases import small_net_dict  # noqa: E402
 
@@ -50,6 +50,28 @@ def test_mfd_sumo_writes_the_experiment_table_figures_and_a_gui_configuration(tm
                  "runs/sumo__short__proposed.npz", "runs/mpc__short__none.npz", "run_info.json"):
         assert (out / name).is_file(), name
     assert json.loads((out / "run_info.json").read_text())["command"].startswith("mfd-sumo --network ")
+
+
+def test_max_run_min_ends_every_run_there_and_the_config_copy_says_so(tmp_path, network_file):
+    out = tmp_path / "out"
+    # the short demand lasts 8 minutes (sumo_cases.SHORT): 4 minutes cut it on both plants
+    rc = main(["--network", str(network_file), "--scenarios", "short", "--strategies", "none", "--max-run-min", "4",
+               "--block", "2", "--spacing", "150", "--jobs", "1", "--no-figures", "--no-progress", "--out", str(out)])
+    assert rc == 0
+    with open(out / "metrics.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert [(r["mode"], r["steps"], r["all_exited"]) for r in table] == [("sumo", "4", "false"), ("mpc", "4", "false")]
+    copy = yaml.safe_load((out / "config.yaml").read_text())
+    assert copy["max_run_min"] == 4 and copy["regions"] == small_net_dict()["regions"]
+    assert json.loads((out / "run_info.json").read_text())["options"]["max_run_min"] == 4.0
+
+
+def test_the_config_copy_replaces_max_run_min_and_keeps_the_comments():
+    text = "# fitted\nname: x\nmax_run_min: 360  # the cut\nscenarios: {}\n"
+    assert config_text(text, None) == text
+    assert config_text(text, 720) == "# fitted\nname: x\nmax_run_min: 720  # --max-run-min\nscenarios: {}\n"
+    flow = "{name: x, max_run_min: 360}\n"  # not a line of its own: the data rewritten, the comments lost
+    assert yaml.safe_load(config_text(flow, 720)) == {"name": "x", "max_run_min": 720.0}
 
 
 def test_bad_options_name_the_option(tmp_path, network_file, capsys):

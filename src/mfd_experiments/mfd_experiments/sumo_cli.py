@@ -75,6 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="stop every calibration run after K steps (default: when every vehicle has exited, at most "
                     "max_run_min); past capacity a jammed SUMO run costs seconds per step, and the windows after the "
                     "demand ends add little to the fit")
+    ap.add_argument("--max-run-min", type=positive_float, metavar="MIN",
+                    help="end every run at MIN minutes of simulated time (default: the network file's max_run_min); "
+                    "a run that jams past the file's end counts its vehicles still inside only up to there, a lower "
+                    "bound of their time, which a longer run measures")
     ap.add_argument("--steps", type=positive_int, metavar="K",
                     help="stop every run after K steps (default: when every vehicle has exited, at most max_run_min)")
     add_arguments(ap, skip=("strategy",))
@@ -138,6 +142,25 @@ def _levels(text: str) -> list:
     return items
 
 
+def with_run_length(net, max_run_min: float | None):
+    """`net` whose runs end at `max_run_min` (None: the file's own)."""
+    return net if max_run_min is None else dataclasses.replace(net, max_run_min=float(max_run_min))
+
+
+def config_text(text: str, max_run_min: float | None) -> str:
+    """The network file's text as the runs used it: with `--max-run-min`, its `max_run_min` replaced."""
+    if max_run_min is None:
+        return text
+    lines = text.splitlines(keepends=True)
+    at = [i for i, line in enumerate(lines) if line.startswith("max_run_min:")]
+    if len(at) != 1:  # the keyword is not on one top-level line of its own: rewrite the data, without comments
+        data = yaml.safe_load(text)
+        data["max_run_min"] = float(max_run_min)
+        return f"# --max-run-min {max_run_min:g}\n" + yaml.safe_dump(data, sort_keys=False)
+    lines[at[0]] = f"max_run_min: {max_run_min:g}  # --max-run-min\n"
+    return "".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from mfd_sim.sumo.calibration import calibrate, calibrated_network_dict, calibration_figure, write_network_yaml
@@ -145,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         source = Path(args.network) if args.network else packaged_config()
-        net = load_network(source)
+        net = with_run_length(load_network(source), args.max_run_min)
         grid_shape(net)
         bad = [s for s in args.strategies if s not in SUMO_STRATEGIES]
         if bad:
@@ -193,8 +216,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"mfd-sumo: the fitted MFDs make no valid network file: {err}", file=sys.stderr)
             return 1
         source = write_network_yaml(out / "calibration" / "calibrated.yaml", data, cal)
-        net = load_network(source)
-    (out / CONFIG_COPY).write_text(source.read_text())
+        net = with_run_length(load_network(source), args.max_run_min)
+    (out / CONFIG_COPY).write_text(config_text(source.read_text(), args.max_run_min))
 
     scenarios, seen = {}, {}
     seeds = [args.seed + k for k in range(args.seeds)]
