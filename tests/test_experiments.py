@@ -267,6 +267,23 @@ def test_control_period_and_max_steps(config, tmp_path):
         check_png(out / name, min_bytes=3000)
 
 
+def test_the_guide_s_solve_times_are_in_the_trajectory_and_the_row(config, tmp_path):
+    out = tmp_path / "guided"
+    code = cli.main(["--config", str(config), "--scenarios", "heavy", "--strategies", "proposed", "--horizon", "6",
+                     "--guide-period", "3", "--guide-horizon", "30", "--out", str(out), "--no-progress"])
+    assert code == 0
+    (row,) = outputs.read_metrics_csv(out / "metrics.csv")
+    t = outputs.load_trajectory(out / "runs" / "heavy__proposed.npz")
+    guided = np.flatnonzero(t["guide_time_s"] > 0)
+    # solved first at step 0, then after steps 2, 5, 8, ... (stage ends on the clock)
+    assert guided[:3].tolist() == [0, 2, 5] and np.all((guided[1:] + 1) % 3 == 0)
+    assert row["guide_time_total_s"] == pytest.approx(t["guide_time_s"].sum())
+    assert row["guide_time_max_s"] == pytest.approx(t["guide_time_s"].max()) and row["guide_time_max_s"] > 0
+    assert cli.compare_rows([row], cli.recompute_rows(out)) == []
+    unguided = outputs.row_from_trajectory({k: v for k, v in t.items() if k != "guide_time_s"})
+    assert np.isnan(unguided["guide_time_total_s"])  # saved before the column: not recorded, not 0
+
+
 def test_a_zero_warm_budget_sends_every_warm_start_to_the_interior_point(config, tmp_path):
     out = tmp_path / "w"
     code = cli.main([

@@ -14,9 +14,9 @@ import pytest
 from mfd_coordinator.coordinator import Coordinator
 from mfd_coordinator.lp.guide import LongHorizonGuide, guide_settings
 from mfd_coordinator.lp.inputs import lp_parameters
-from mfd_coordinator.lp.problem import build_problem
+from mfd_coordinator.lp.problem import TERMINAL_VALUES, build_problem
 from mfd_coordinator.lp.settings import ProblemSettings
-from mfd_coordinator.lp.solvers import LPSolver
+from mfd_coordinator.lp.solvers import LPSolver, SolveResult
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_model.demand import demand_series
 from mfd_model.network import network_from_dict
@@ -121,6 +121,22 @@ def test_the_guide_is_re_solved_on_the_clock_and_refuses_stages_longer_than_a_ch
         ProblemSettings(guide_period=5, terminal_cost=False)
     with pytest.raises(ValueError, match="guide_horizon"):
         ProblemSettings(guide_horizon=0)
+
+
+def test_a_failed_guide_solve_is_tried_again_on_the_clock_and_the_fine_lp_keeps_free_flow_prices():
+    net = bottleneck(1500)
+    guide = LongHorizonGuide(net, ProblemSettings(guide_period=5, guide_horizon=40))
+    solve = guide.lp.solve
+    fails = iter([True, True, False])  # the first two solves fail, the third succeeds
+    guide.lp.solve = lambda values: SolveResult("time limit", ok=False) if next(fails) else solve(values)
+    assert guide.due(0) and not guide.update(_start(net, guide.horizon), 0)
+    assert [s for s in range(1, 10) if guide.due(s)] == [4, 9]  # not at every step after the failure
+    assert not guide.update(_start(net, guide.horizon), 4)
+    ff = guide.cpb.free_flow_terminal
+    assert {k: v.tolist() for k, v in guide.terminal_values(5).items()} == {
+        name: ff[state].tolist() for name, state in TERMINAL_VALUES.items()}  # no prices yet: the free-flow bound
+    assert guide.update(_start(net, guide.horizon), 9) and (guide.failures, guide.solves) == (2, 1)
+    assert [s for s in range(10, 20) if guide.due(s)] == [14, 19]
 
 
 def test_a_guided_rolling_horizon_serves_everyone_and_reports_the_guide_s_solves():

@@ -70,6 +70,10 @@ TIMING_COLUMNS = [
     # solves that took longer than the node's deadline (`SolverSettings.time_limit_s`), as
     # measured: an offline run lets them finish (docs/experiments.md, Reproducibility)
     "solves_over_deadline",
+    # the long-horizon guide's solves (`--guide-period`), beside the fine solves above: 0
+    # without a guide, NaN in a trajectory saved before they were recorded
+    "guide_time_max_s",
+    "guide_time_total_s",
     "build_time_s",
     "wall_time_s",
 ]
@@ -102,6 +106,7 @@ TRAJECTORY_KEYS = (
     "tracking_error_veh",  # max over regions of |vehicles after the step - the plan's prediction|; NaN: no plan
     "solved",  # bool: the coordinator solved an LP for this step
     "solve_time_s",  # solver + setup time of that solve (0 where none)
+    "guide_time_s",  # solver + setup time of the guide's solve before it (0 where none)
     "source",  # str: solve / plan / fallback-plan / default
     "solver_status",  # str
     "solve_method",  # str: warm simplex / cold simplex / interior point / interior point after warm (cold) stall
@@ -201,7 +206,16 @@ def metrics_from_trajectory(traj: dict) -> dict:
         "solves": int(solved.sum()),
         "solver_failures": int((solved & np.isin(source, FAILED_SOURCES)).sum()),
         **solve_time_columns(times, float(traj.get("deadline_s", 0.0))),
+        **guide_time_columns(traj.get("guide_time_s")),
     }
+
+
+def guide_time_columns(guide_times) -> dict:
+    """The guide's time columns of a row from its per-step solve times [s] (None: not recorded)."""
+    if guide_times is None:
+        return {"guide_time_max_s": float("nan"), "guide_time_total_s": float("nan")}
+    t = np.asarray(guide_times, dtype=float)
+    return {"guide_time_max_s": float(t.max(initial=0.0)), "guide_time_total_s": float(t.sum())}
 
 
 def solve_time_columns(times, deadline_s: float) -> dict:

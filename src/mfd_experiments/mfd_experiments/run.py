@@ -22,7 +22,13 @@ from mfd_coordinator.config import CoordinatorConfig
 from mfd_coordinator.coordinator import ClosedLoopResult, tracking_errors
 from mfd_experiments.closed_loop import run_closed_loop
 from mfd_experiments.lp_model import run_coordinator_on_lp_model
-from mfd_experiments.outputs import FAILED_SOURCES, run_key, solve_time_columns, tracking_columns
+from mfd_experiments.outputs import (
+    FAILED_SOURCES,
+    guide_time_columns,
+    run_key,
+    solve_time_columns,
+    tracking_columns,
+)
 from mfd_model.metrics import trajectory_arrays
 from mfd_model.network import Network
 from mfd_model.runner import everyone_exited, run
@@ -108,6 +114,7 @@ def step_arrays(statuses: list, steps: int) -> dict:
     """Per-step solver columns aligned with the plant records."""
     solved = np.zeros(steps, dtype=bool)
     times = np.zeros(steps)
+    guide = np.array([st.guide_time_s for st in statuses[:steps]] + [0.0] * max(0, steps - len(statuses)))
     source = np.full(steps, "plan", dtype=object)
     status = np.full(steps, "", dtype=object)
     method = np.full(steps, "", dtype=object)
@@ -116,13 +123,13 @@ def step_arrays(statuses: list, steps: int) -> dict:
         if st.source not in ("plan", "after-plan"):
             solved[i] = True
             times[i] = st.solve_time_s + st.setup_time_s
-    return {"solved": solved, "solve_time_s": times, "source": source.astype(str), "solver_status": status.astype(str),
-            "solve_method": method.astype(str)}
+    return {"solved": solved, "solve_time_s": times, "guide_time_s": guide, "source": source.astype(str),
+            "solver_status": status.astype(str), "solve_method": method.astype(str)}
 
 
 def no_solves(steps: int) -> dict:
     """The per-step solver columns of a run without a coordinator."""
-    return {"solved": np.zeros(steps, dtype=bool), "solve_time_s": np.zeros(steps),
+    return {"solved": np.zeros(steps, dtype=bool), "solve_time_s": np.zeros(steps), "guide_time_s": np.zeros(steps),
             "source": np.full(steps, "default"), "solver_status": np.full(steps, ""),
             "solve_method": np.full(steps, "")}
 
@@ -208,6 +215,7 @@ def execute_run(net: Network, spec: RunSpec, report=None) -> RunOutput:
         "solves": int(len(times)),
         "solver_failures": int(sum(1 for s in res.statuses if s.source in FAILED_SOURCES)),
         **solve_time_columns(times, deadline_of(spec.config)),
+        **guide_time_columns(cols["guide_time_s"]),
         "build_time_s": float(res.build_time_s),
         "wall_time_s": wall,
         "error": "",

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfd_coordinator.coordinator import controller, tracking_errors
-from mfd_experiments.outputs import FAILED_SOURCES, solve_time_columns, tracking_columns
+from mfd_experiments.outputs import FAILED_SOURCES, guide_time_columns, solve_time_columns, tracking_columns
 from mfd_experiments.run import (
     RunOutput,
     RunSpec,
@@ -128,6 +128,7 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
         "solves": int(cols["solved"].sum()),
         "solver_failures": int(sum(1 for s in statuses if s.source in FAILED_SOURCES)),
         **solve_time_columns(times, deadline_of(spec.config)),
+        **guide_time_columns(cols["guide_time_s"]),
         "build_time_s": float(coord.build_time_s) if coord is not None else 0.0,
         "wall_time_s": wall,
         "error": "",

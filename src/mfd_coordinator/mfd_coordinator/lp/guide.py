@@ -64,6 +64,7 @@ class LongHorizonGuide:
         self.lp = LPSolver(self.cpb, solver)
         self.lp.keep_duals = True
         self.solved_at: int | None = None
+        self.tried_at: int | None = None  # the last step a solve was attempted at, solved or not
         self._values: dict[str, np.ndarray] | None = None  # name -> (stages, size): cost-to-go after each stage end
         self.solves = 0
         self.failures = 0
@@ -79,12 +80,17 @@ class LongHorizonGuide:
         return self.settings.horizon
 
     def due(self, step: int) -> bool:
-        """Re-solve at this step: the first time, and every `period` steps with its stage ends on the clock."""
-        return self._values is None or (step + 1) % self.period == 0 and step != self.solved_at
+        """Re-solve at this step: the first time, and every `period` steps with its stage ends on the clock.
+
+        A failed solve is tried again on the clock too, not at the next step: a guide that
+        fails at the time limit would otherwise take that long at every step.
+        """
+        return self.tried_at is None or (step + 1) % self.period == 0 and step != self.tried_at
 
     def update(self, values: LPParameters, step: int) -> bool:
         """Solve the guide at `values` (over its horizon) at `step`; False (the last prices kept) if it fails."""
         self.last = res = self.lp.solve(values)
+        self.tried_at = step
         if not res.ok:
             self.failures += 1
             return False
