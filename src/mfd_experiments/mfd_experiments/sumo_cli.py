@@ -68,9 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="first fit an MFD per region from uncontrolled SUMO runs at these multiples of the first "
                     "scenario's demand, spread over every region (e.g. 1,2,3,4); S:W: S x the demand with each of "
                     "the scenario's origins sending W x what another region sends, which saturates the entries "
-                    "(e.g. 4:16); S:W:neighbours: the trips go to the neighbouring regions only, which saturates the "
-                    "boundaries (e.g. 3:1:neighbours); then run on the fitted network file.  --jobs runs the levels "
-                    "side by side")
+                    "(e.g. 4:16); S:W:neighbours: the trips go to the neighbouring regions only, which puts every "
+                    "trip on a boundary (e.g. 3:1:neighbours); then run on the fitted network file.  --jobs runs "
+                    "the levels side by side")
     ap.add_argument("--calibration-steps", type=positive_int, metavar="K",
                     help="stop every calibration run after K steps (default: when every vehicle has exited, at most "
                     "max_run_min); past capacity a jammed SUMO run costs seconds per step, and the windows after the "

@@ -227,8 +227,9 @@ def loading_split(net: Network, origin_weight: float = 1.0, pattern: str = "spre
     every trip crosses exactly one boundary.  A spread level loads the regions, and a
     boundary there carries only the trips that happen to cross it on the way, below
     what it could take: its flow is an observed flow, a lower bound of its capacity.  A
-    capacity is only seen where more wants to cross than it takes; at a high enough
-    multiple the neighbours' trips queue the boundaries.
+    capacity is only seen where more wants to cross than it takes, and a neighbours level
+    puts all of the demand on the boundaries (on a signalised grid they still queue only
+    once the entries saturate or the region ahead spills back: docs/sumo.md).
     """
     if pattern not in PATTERNS:
         raise ConfigError(f"levels: a level's pattern must be one of {', '.join(PATTERNS)}, got {pattern!r}")
