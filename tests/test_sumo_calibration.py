@@ -11,8 +11,8 @@ pytest.importorskip("libsumo")
 from mfd_model.network import ConfigError, load_network, network_from_dict  # noqa: E402
 from mfd_sim.sumo.calibration import (  # noqa: E402
     B_BOUNDARY,
+    B_CRITICAL,
     B_ENTRY,
-    B_OBSERVED,
     CUT_WINDOWS,
     LevelRun,
     LoadingLevel,
@@ -124,7 +124,7 @@ def test_fit_returns_a_known_mfd_and_a_saturated_entry_capacity_exactly():
     # 1500 with the readings deep in the jam)
     assert fit.b_max_rule == B_ENTRY and fit.b_max == pytest.approx(1200.0, rel=1e-9)
     assert fit.b_boundary is None  # no boundary into it was queued
-    assert cal.fits[1].b_max_rule == B_OBSERVED  # nothing saturated there
+    assert cal.fits[1].b_max_rule == B_CRITICAL  # nothing saturated there
 
 
 def test_an_origin_takes_its_entry_capacity_and_other_regions_their_boundaries():
@@ -150,23 +150,26 @@ def test_an_origin_takes_its_entry_capacity_and_other_regions_their_boundaries()
     assert fits[0].b_boundary == pytest.approx(700.0)
     assert (fits[1].b_max_rule, fits[1].b_max) == (B_BOUNDARY, pytest.approx(900.0))
     assert fits[1].b_entry == pytest.approx(1500.0)
-    assert fits[2].b_max_rule == B_OBSERVED
+    assert fits[2].b_max_rule == B_CRITICAL
     # region 4 is an origin whose entry never saturated: its boundary's capacity is measured, the entry's is not
     assert (fits[3].b_max_rule, fits[3].b_max, fits[3].b_entry) == (B_BOUNDARY, pytest.approx(1000.0), None)
 
 
-def test_where_no_capacity_was_reached_b_max_is_the_observed_flow_and_the_file_says_so(tmp_path):
+def test_where_no_capacity_was_reached_b_max_is_the_critical_flow_and_the_file_says_so(tmp_path):
     net = small_net()
     flow = np.linspace(100.0, 1300.0, len(RHO))  # the entry follows its demand: no backlog, no queue
     cal = fit_runs(net, [synthetic_run(net, entry={0: flow})], window=1)
     fit = cal.fits[0]
-    assert fit.b_max_rule == B_OBSERVED and fit.b_entry is None and fit.b_boundary is None
-    assert fit.b_max == pytest.approx(np.percentile(flow, 95))  # the earlier rule: busiest of entry and boundaries
+    assert fit.b_max_rule == B_CRITICAL and fit.b_entry is None and fit.b_boundary is None
+    # the fitted q_c (1800 here), not the busiest flow seen (1240), which is kept beside it
+    assert fit.b_max == fit.q_c == pytest.approx(Q_C, rel=1e-12)
+    assert fit.b_observed == pytest.approx(np.percentile(flow, 95))
     assert any("region 1: neither its entry nor a boundary into it saturated" in n for n in cal.notes)
     data = calibrated_network_dict(small_net_dict(), cal)
+    assert data["regions"][0]["b_max"] == pytest.approx(Q_C)
     text = write_network_yaml(tmp_path / "calibrated.yaml", data, cal).read_text()
-    assert "# region 1: neither its entry nor a boundary into it saturated; B_max is an observed flow, a lower " \
-           "bound of the capacity" in text
+    assert f"# region 1: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to " \
+           f"{np.percentile(flow, 95):.0f} veh/h, a lower bound of the capacity)" in text
     assert "capacity, read where" not in text
     assert load_network(tmp_path / "calibrated.yaml").b_max[0] == pytest.approx(round(fit.b_max, 1))
 

@@ -31,10 +31,16 @@ its boundary streets was queued (SUMO's halting time on them, `edgeData`).
   capacity, so their spread is noise, which a high percentile would read as capacity.
   The model has one `B_max` per region for both laws: an origin of the network file
   takes its entry's, any other region its boundaries' (else the other one).  Where no
-  capacity was reached, the earlier rule: the 95th percentile of all the windows' flows
-  over the busiest boundary or the entry, an observed flow and so a lower bound of the
-  capacity; the result says so (`b_max_rule`).  Where fewer than `MIN_CROSSINGS`
-  vehicles ever crossed into the region, the source network's value is kept.
+  capacity was reached, `B_max` is the region's fitted `q_c` (`B_CRITICAL`): what was
+  seen there (`b_observed`, the 95th percentile of all the windows' flows over the
+  busiest boundary or the entry) is a lower bound of the capacity, and the LP reads
+  `B_max` as a hard cap, so a lower bound holds vehicles the streets could take (on the
+  skewed jam in SUMO it doubled proposed's time per vehicle, docs/sumo.md).  The entries
+  that were measured read 0.9-1.15 `q_c`, and the boundaries of a signalised grid queue
+  only once the entries saturate or the region ahead spills back, which the law's fall
+  with the receiving density still prices.  The result says which rule each region
+  took (`b_max_rule`).  Where fewer than `MIN_CROSSINGS` vehicles ever crossed into the
+  region, the source network's value is kept.
 
 A level's run is cut once the network has gridlocked (`gridlocked`): more steps would only
 repeat the same jammed windows, at seconds of SUMO per step.
@@ -75,7 +81,7 @@ GRIDLOCK_FLAT = 0.05  # the network's accumulation changes by at most this share
 GRIDLOCK_MIN = 30.0  # at the network's outflow its vehicles would take this long to leave their regions
 STEADY_SHARE = 0.02  # a region's accumulation changing by less than this per window is neither rising nor falling
 
-B_ENTRY, B_BOUNDARY, B_OBSERVED, B_SOURCE = "entry capacity", "boundary capacity", "observed flow", "source"
+B_ENTRY, B_BOUNDARY, B_CRITICAL, B_SOURCE = "entry capacity", "boundary capacity", "critical flow", "source"
 PATTERNS = ("spread", "neighbours")  # where a loading level's trips go (`loading_split`)
 PATTERN_TAG = {"neighbours": "nb"}  # in a level's label and name; none for "spread"
 
@@ -168,10 +174,11 @@ class RegionFit:
     rho_j: float
     b_max: float
     rho_j_measured: bool
-    b_max_rule: str  # B_ENTRY, B_BOUNDARY (capacities reached), B_OBSERVED (a lower bound) or B_SOURCE
+    b_max_rule: str  # B_ENTRY, B_BOUNDARY (capacities reached), B_CRITICAL (none reached: q_c) or B_SOURCE
     samples: int
     b_entry: float | None = None  # the entry's capacity, where it saturated
     b_boundary: float | None = None  # the boundaries' capacity, where one was queued
+    b_observed: float | None = None  # B_CRITICAL: the busiest flow seen, a lower bound of the capacity
 
 
 @dataclass
@@ -472,12 +479,14 @@ def fit_runs(net: Network, runs: list[LevelRun], window: int = 5) -> Calibration
         if r not in origins:  # the entry law applies to the network file's origins only
             measured_b.reverse()
         rule, b_max = next(((rule, b) for rule, b in measured_b if b is not None), (None, None))
+        b_observed = None
         if rule is None and crossings >= MIN_CROSSINGS:
-            # the earlier rule: every region is an origin of the loading runs, so its entry flow counts too
+            # every region is an origin of the loading runs, so its entry flow counts too
             flows = [pooled("transfers", e) / ts_h for e in into] + [pooled("admitted", r) / ts_h]
-            rule, b_max = B_OBSERVED, max(float(np.percentile(f, 95)) for f in flows)
-            notes.append(f"region {rid!r}: neither its entry nor a boundary into it saturated; B_max is an observed "
-                         "flow, a lower bound of the capacity")
+            b_observed = max(float(np.percentile(f, 95)) for f in flows)
+            rule, b_max = B_CRITICAL, q_c
+            notes.append(f"region {rid!r}: neither its entry nor a boundary into it saturated; B_max is its q_c "
+                         f"(observed up to {b_observed:.0f} veh/h, a lower bound of the capacity)")
         elif rule is None:
             rule, b_max = B_SOURCE, float(net.b_max[r])
             notes.append(f"region {rid!r}: {crossings:g} vehicles crossed into it; B_max kept from the source")
@@ -485,7 +494,8 @@ def fit_runs(net: Network, runs: list[LevelRun], window: int = 5) -> Calibration
             notes.append(f"region {rid!r}: v_f T_s = {v_f * ts_h:.3f} km exceeds L_r = {L:.3f} km")
         if not measured:
             notes.append(f"region {rid!r}: never congested; rho_J kept at the source ratio rho_J/rho_c")
-        fits.append(RegionFit(L, v_f, q_c, rho_c, rho_j, b_max, measured, rule, int(rho.size), b_entry, b_boundary))
+        fits.append(RegionFit(L, v_f, q_c, rho_c, rho_j, b_max, measured, rule, int(rho.size), b_entry, b_boundary,
+                              b_observed))
     notes += [f"level {x.level.label}: {x.cut}; cut there" for x in runs if x.cut]
     return Calibration(net, runs, fits, window, notes)
 
