@@ -35,7 +35,7 @@ its boundary streets was queued (SUMO's halting time on them, `edgeData`).
   seen there (`b_observed`, the 95th percentile of all the windows' flows over the
   busiest boundary or the entry) is a lower bound of the capacity, and the LP reads
   `B_max` as a hard cap, so a lower bound holds vehicles the streets could take (on the
-  skewed jam in SUMO it doubled proposed's time per vehicle, docs/sumo.md).  The entries
+  skewed jam in SUMO it more than doubled proposed's time per vehicle, docs/sumo.md).  The entries
   that were measured read 0.9-1.15 `q_c`, and the boundaries of a signalised grid queue
   only once the entries saturate or the region ahead spills back, which the law's fall
   with the receiving density still prices.  The result says which rule each region
