@@ -6,18 +6,18 @@
 # Network file with a triangular MFD per region fitted from uncontrolled SUMO runs (mfd_sim.sumo).
 # loading levels ['x1', 'x3', 'x4 o16'], windows of 5 steps
 # B_max the entry capacity measured past saturation: regions [1, 4, 11, 16]
-# region 2: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 3: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 5: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 6: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 7: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 8: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 9: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 10: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 12: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 13: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 14: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
-# region 15: neither its entry nor a boundary into it saturated; B_max is its q_c (no capacity reached)
+# region 2: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2605 veh/h, a lower bound of the capacity)
+# region 3: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2593 veh/h, a lower bound of the capacity)
+# region 5: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2926 veh/h, a lower bound of the capacity)
+# region 6: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 1909 veh/h, a lower bound of the capacity)
+# region 7: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2146 veh/h, a lower bound of the capacity)
+# region 8: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2582 veh/h, a lower bound of the capacity)
+# region 9: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 1662 veh/h, a lower bound of the capacity)
+# region 10: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2281 veh/h, a lower bound of the capacity)
+# region 12: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 1938 veh/h, a lower bound of the capacity)
+# region 13: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 1296 veh/h, a lower bound of the capacity)
+# region 14: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 1671 veh/h, a lower bound of the capacity)
+# region 15: neither its entry nor a boundary into it saturated; B_max is its q_c (observed up to 2501 veh/h, a lower bound of the capacity)
 # Reduced calibration of the default case, seed 0: levels 1 and 3 x heavy spread over every region and
 # 4 x heavy with the origins 16 times as loaded, each cut at 90 steps (docs/sumo.md, Calibration);
 # scenarios rush (1.5 x heavy) and jam (2 x heavy) added, as in config/manhattan16-sumo.yaml.
