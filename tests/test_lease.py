@@ -40,16 +40,33 @@ def test_a_newcomer_standby_listens_twice_as_long_as_a_primary():
     assert sb.tick(3.99) is None and sb.tick(4.0) == "took" and sb.term == 1
 
 
-def test_a_holder_that_could_not_renew_in_time_has_lost_the_lease_and_stops_commanding_at_half_of_it():
+def test_a_holder_that_could_not_renew_within_half_the_timeout_has_lost_the_lease_and_stops_commanding():
     lease = Lease("a", rank=0, timeout_s=T, now=0.0)
     assert all(lease.tick(2.0 + 0.5 * k) in ("took", None) for k in range(17))  # renewed up to t = 10
     assert lease.holding
     assert lease.may_command(11.0) and not lease.may_command(11.01)
-    assert lease.tick(12.01) == "lost" and not lease.holding and lease.given_up == 1
+    assert lease.tick(11.01) == "lost" and not lease.holding and lease.given_up == 1
     # it must win it again like a newcomer: listen a timeout, and yield to a live holder
-    lease.heard(Claim("b", ACTIVE, 2, 1), 12.5)
-    assert lease.tick(14.1) is None and not lease.holding
-    assert lease.tick(14.6) == "took" and lease.term == 3  # b silent since 12.5: above every term seen
+    lease.heard(Claim("b", ACTIVE, 2, 1), 11.5)
+    assert lease.tick(13.4) is None and not lease.holding
+    assert lease.tick(13.51) == "took" and lease.term == 3  # b silent since 11.5: above every term seen
+
+
+def test_a_holder_paused_for_less_than_the_timeout_renews():
+    lease = Lease("a", rank=0, timeout_s=T, now=0.0)
+    lease.tick(2.0)
+    assert lease.tick(3.0) is None and lease.holding  # 1.0 s since the last renewal: half the timeout
+
+
+def test_a_holder_whose_last_heartbeat_never_left_does_not_command_beside_the_follower_that_took_over():
+    a = Lease("a", rank=0, timeout_s=T, now=0.0)
+    b = Lease("b", rank=1, timeout_s=T, now=0.0)
+    for k in range(16):  # a renews every 0.5 s up to t = 9.5, and b hears each heartbeat
+        a.tick(2.0 + 0.5 * k)
+        b.heard(a.claim(), 2.0 + 0.5 * k)
+    assert a.tick(10.0) is None  # renewed at 10.0, then stopped before its heartbeat went out
+    assert b.tick(11.51) == "took"  # 2 s after the heartbeat of 9.5, the last b heard
+    assert a.tick(11.7) == "lost" and not a.may_command(11.7)  # continued: 1.7 s since it renewed
 
 
 def test_of_two_holders_the_higher_term_stays():

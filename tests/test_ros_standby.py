@@ -5,9 +5,19 @@ import pytest
 from std_msgs.msg import String
 
 from mfd_coordinator.ros.coordinator_node import CoordinatorNode
+from mfd_model.command import default_command
 from mfd_model.messages import dims_of
 from mfd_model.network import load_network
-from mfd_msgs_py import COMMAND_TOPIC, LEASE_TOPIC, decode_command, decode_lease, from_ros, qos_profile
+from mfd_msgs_py import (
+    COMMAND_TOPIC,
+    LEASE_TOPIC,
+    decode_command,
+    decode_lease,
+    encode_command,
+    from_ros,
+    qos_profile,
+    to_ros,
+)
 from mfd_sim.simulator_node import SimulatorNode
 
 pytestmark = pytest.mark.ros
@@ -102,3 +112,25 @@ def test_a_deactivated_primary_hands_over_at_once(ros):
     assert standby.keeper.lease.holding and standby.keeper.lease.term == 2
     assert primary.status().values["active"] == "false"
 
+
+
+def test_a_command_only_the_standby_got_from_a_dying_primary_is_sent_again(ros):
+    """A primary killed while publishing can reach the standby and not the simulator: the standby, which saw that
+    step's command but no newer state, answers the step itself."""
+    primary, standby = _pair(ros)
+    node, steps, beats = _listen(ros)
+    assert ros.spin_until(lambda: primary.keeper.lease.holding, LIMIT_S)
+    sim, sources = _simulator(ros)
+    net = load_network()
+
+    def die_half_sent():
+        k = sim.session.step
+        text = encode_command(default_command(net), DIMS, valid_from_step=k, valid_until_step=k + H - 1,
+                              strategy="proposed", horizon=H, status="optimal", objective=None, solve_time_s=0.0)
+        standby.keeper._on_command(to_ros(text))  # delivered to the standby only
+        ros.remove(primary)
+
+    _run(ros, sim, node, 5, die_half_sent)
+    assert sources == ["fresh"] * N  # step 5 was answered: no step on a held or the default command
+    assert sorted(steps) == list(range(len(steps))) and len(steps) >= N
+    assert standby.keeper.flushed == 1 and standby.keeper.lease.takeovers == 1

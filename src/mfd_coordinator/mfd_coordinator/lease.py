@@ -4,9 +4,12 @@ One coordinator holds the lease and publishes the commands; the others
 follow the states and keep their LP warm, publishing nothing.  The rule:
 
 * The holder renews the lease with a heartbeat every ``timeout_s / 4``.  One
-  that could not renew within ``timeout_s`` (frozen, or starved of CPU) has
-  lost it: a standby may have taken over meanwhile, so it must win the lease
-  again like a newcomer before it commands.
+  that could not renew within ``timeout_s / 2`` (frozen, or starved of CPU)
+  has lost it: a standby may have taken over meanwhile, so it must win the
+  lease again like a newcomer before it commands.  Half, not the whole
+  timeout: the heartbeat sent just before a pause may never have left (a
+  stopped process's writer sends nothing), so a follower counts its
+  timeout from the heartbeat before, up to one period earlier.
 * A follower that has heard no live holder (an "active" heartbeat younger
   than ``timeout_s``) takes the lease with a term one above every term it
   has seen.  A holder that is deactivated says "standby" once, so a follower
@@ -96,7 +99,7 @@ class Lease:
     def tick(self, now: float) -> str | None:
         """Renew, lose or take the lease: "took", "lost" or None (nothing changed)."""
         if self.holding:
-            if now - self._renewed_at > self.timeout_s:
+            if now - self._renewed_at > self.timeout_s / 2:
                 self._give_up(now)
                 return "lost"
             self._renewed_at = now

@@ -192,16 +192,19 @@ class CoordinatorNode(ManagedNode):
             self.ignored_inactive += 1
             return
         try:
-            submit(from_ros(msg))
+            return submit(from_ros(msg))
         except (TypeError, ValueError) as err:  # MessageError is a ValueError
             self.rejected += 1
             self.get_logger().warning(f"{kind} rejected: {err}")
         except Exception as err:  # noqa: BLE001 -- a checker's bug must not end the node
             self.rejected += 1
             self.get_logger().error(f"{kind} rejected: unexpected {type(err).__name__} while checking it")
+        return None
 
     def _on_state(self, msg) -> None:
-        self._take("state", self.service.submit_state, msg)
+        state = self._take("state", self.service.submit_state, msg)
+        if state is not None and self.keeper is not None:
+            self.keeper.saw_state(state.step)
 
     def _on_forecast(self, msg) -> None:
         self._take("forecast", self.service.submit_forecast, msg)

@@ -3,9 +3,14 @@
 The node solves every state whatever its role and hands each answer to
 `publish`.  While the lease is held and fresh the answer goes out at once;
 otherwise it is kept, the newest only, and sent when this node takes the
-lease over, unless a command for that step (or a later one) was already seen
-on /mfd/command: the step the old holder did not answer is answered within
-one heartbeat of the takeover, and no step twice.  The /mfd/command publisher
+lease over, unless a command for a later step was already seen on
+/mfd/command, or one for that step and a newer state came too: the step the
+old holder did not answer is answered within one heartbeat of the takeover,
+and no step twice.  A command seen for the kept step with no newer state
+behind it is sent again: the simulator steps within milliseconds of its
+command, while a takeover comes a timeout after the old holder fell silent,
+so it never got that command (a holder killed while publishing reaches some
+readers and not others, and a dead writer resends nothing).  The /mfd/command publisher
 exists only while the lease is held, so the ROS graph shows exactly one
 commanding node.
 
@@ -51,6 +56,7 @@ class LeaseKeeper:
         self._pub = None
         self._kept: tuple[int, str] | None = None  # the newest answer not sent
         self._commanded = -1  # the latest step a command was seen for, from any coordinator
+        self._state_step = -1  # the step of the newest state the node received
         self._entities: list = []
         self._timer = None
 
@@ -95,6 +101,11 @@ class LeaseKeeper:
             self.withheld += 1
             return False
 
+    def saw_state(self, step: int) -> None:
+        """The node received the state of `step` (the latest, not the highest: a restarted simulator goes back)."""
+        with self._lock:
+            self._state_step = step
+
     def _send(self, step: int, text: str) -> None:
         self._pub.publish(to_ros(text))
         self._commanded = max(self._commanded, step)
@@ -114,11 +125,12 @@ class LeaseKeeper:
                 self.log("warning", "could not renew the lease in time: standing by until it is won again")
             if self._kept is not None and self._pub is not None and self.lease.may_command(time.monotonic()):
                 step, text = self._kept
-                if step > self._commanded:
+                unanswered = step > self._commanded or (step == self._commanded and self._state_step <= step)
+                if unanswered:
                     self._send(step, text)
                     self.flushed += 1
                 else:
-                    self._kept = None  # another coordinator answered that step
+                    self._kept = None  # another coordinator answered that step, and the simulator went on
         self._beat()
 
     def _beat(self) -> None:
