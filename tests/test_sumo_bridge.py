@@ -43,9 +43,18 @@ def sumo_view(scn):
     return driving, on_streets, charging, queued
 
 
+def heading_to_chargers(plant, R):
+    """EVs per station driving to the charger held for them."""
+    heading = np.zeros(R)
+    for v in plant.vehicles.values():
+        if v.status == NETWORK and v.target == "charge":
+            heading[v.station] += 1
+    return heading
+
+
 def test_every_vehicle_counted_once_and_where_sumo_has_it(tmp_path):
     scn = scenario(tmp_path)
-    checked = []
+    checked, seen_heading = [], []
     with SumoPlant(scn) as plant:
 
         def check(rec, _):
@@ -53,15 +62,18 @@ def test_every_vehicle_counted_once_and_where_sumo_has_it(tmp_path):
             total = st.buffer.sum() + st.n.sum() + st.queue.sum() + st.release.sum() + st.exited
             assert total == st.requested == sum(1 for tr in scn.trips if tr.step < st.step)
             driving, on_streets, charging, queued = sumo_view(scn)
-            assert driving == st.n.sum()
+            heading = heading_to_chargers(plant, scn.net.n_regions)
+            assert driving == st.n.sum() + heading.sum() == plant.driving.sum()
             for vid, r in on_streets.items():
                 assert plant.vehicles[vid].region == r
-            assert np.array_equal(charging, st.release.sum(axis=(1, 2, 3)))
+            # an EV driving to the charger held for it counts on that charger, as the model connects it at once
+            assert np.array_equal(charging + heading, st.release.sum(axis=(1, 2, 3)))
+            seen_heading.append(heading.sum())
             assert np.array_equal(queued, st.queue.sum(axis=(1, 2)))
             checked.append(rec.step)
 
         trace = run(plant, None, on_step=check)
-    assert len(checked) == len(trace.records) > 8
+    assert len(checked) == len(trace.records) > 8 and max(seen_heading) > 0
     assert trace.final_state.exited == len(scn.trips)
     # the default command: every EV charges once, at its origin's station, for its group's time
     for tr in scn.trips:
@@ -142,6 +154,9 @@ def test_a_full_station_queues_evs_up_to_its_places(tmp_path):
             most_queued = max(most_queued, rec.queue.max())
             _, _, charging, queued = sumo_view(scn)
             assert (charging <= 2).all() and (queued <= 3).all()
+            # the chargers the state shows free are the ones a queued EV can take: none is held for another
+            free = [plant._free_chargers(r) for r in range(scn.net.n_regions)]
+            assert free == list(2 - plant.state.release.sum(axis=(1, 2, 3)))
 
         trace = run(plant, None, max_steps=25, on_step=check)
     assert most_charging == 2 and most_queued == 3
@@ -199,12 +214,13 @@ def test_perimeter_metering_holds_vehicles_at_the_boundary_streets(tmp_path):
 
 
 def _an_ev_on_its_way_to_charge(plant):
-    """Step the default command until an EV drives, on a street, to its origin's station; its id."""
+    """Step the default command until an EV drives, on a street, to its origin's station, with vehicles in that
+    region's network (the EV itself counts on its charger): a command can meter the region; its id."""
     while True:
         plant.step(None)
         for vid, v in plant.vehicles.items():
             road = libsumo.vehicle.getRoadID(vid) if v.status == NETWORK else ""
-            if v.target == "charge" and road and not road.startswith(":"):
+            if v.target == "charge" and road and not road.startswith(":") and plant.state.n[v.station].sum() > 0:
                 return vid
 
 

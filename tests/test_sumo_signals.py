@@ -16,7 +16,7 @@ from mfd_model.command import default_command  # noqa: E402
 from mfd_model.runner import Decision, run  # noqa: E402
 from mfd_sim.sumo.bridge import SumoPlant  # noqa: E402
 from mfd_sim.sumo.signals import METERED_PROGRAM, MIN_GREEN_S, SATURATION_VEH_H_LANE  # noqa: E402
-from test_sumo_bridge import scenario, sumo_view  # noqa: E402
+from test_sumo_bridge import heading_to_chargers, scenario, sumo_view  # noqa: E402
 
 RATE = SATURATION_VEH_H_LANE / 3600.0  # veh/s per lane
 BUSY = dict(shares=(1.0, 0.0, 0.0), mean_veh_per_h=2400)  # queues at region 1's boundaries when metered
@@ -106,9 +106,10 @@ def test_every_vehicle_counted_once_under_signal_metering(tmp_path):
             st = plant.state
             assert st.buffer.sum() + st.n.sum() + st.queue.sum() + st.release.sum() + st.exited == st.requested
             driving, on_streets, charging, queued = sumo_view(scn)
-            assert driving == st.n.sum()  # a vehicle at a red light is driving, in its region
+            heading = heading_to_chargers(plant, net.n_regions)  # driving, counted on the charger held for it
+            assert driving == st.n.sum() + heading.sum() == plant.driving.sum()  # at a red light: driving
             assert all(plant.vehicles[vid].region == r for vid, r in on_streets.items())
-            assert np.array_equal(charging, st.release.sum(axis=(1, 2, 3)))
+            assert np.array_equal(charging + heading, st.release.sum(axis=(1, 2, 3)))
             assert np.array_equal(queued, st.queue.sum(axis=(1, 2)))
             stopped = [v for v in libsumo.vehicle.getIDList()
                        if libsumo.vehicle.isStopped(v) and not libsumo.vehicle.isStoppedParking(v)]

@@ -13,7 +13,9 @@ Every vehicle that requested entry is in exactly one place, kept in the bridge's
   region), its group its charging demand (0 once it has charged);
 * **queue** (`queue`): parked in the queue area of a station;
 * **charging** (`release`): parked at a station's chargers, in the slot of the step its
-  parking ends;
+  parking ends; or driving to the charger held for it, in the slot of a full charge from
+  now: the model connects an EV at once, and a charger held is one a queued EV cannot
+  take, so the state's free chargers are the station's;
 * **exited**: arrived at its destination street.
 
 The command, step by step (`PlantCommand`'s shares):
@@ -118,7 +120,10 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self._ways: dict = {}  # street paths per (street, streets to go over, destination street)
         # per step, for the calibration: vehicles leaving each region (over a boundary, to a
         # station, at their destination), crossing each directed region edge, and the street
-        # distance driven inside each region by vehicles that have left it
+        # distance driven inside each region by vehicles that have left it; and after each step the
+        # vehicles driving in each region, those on their way to a charger held for them included
+        # (the state counts these on the charger)
+        self.driving = np.zeros(R)
         self.outflow: list[np.ndarray] = []
         self.transfers: list[np.ndarray] = []
         self.region_km = np.zeros(R)
@@ -382,6 +387,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         new = empty_state(net)
         new.step = step
         S = new.release.shape[-1]
+        heading = np.zeros(net.n_regions)
         for o, per_d in enumerate(self._buffers):
             for d, per_g in enumerate(per_d):
                 for g, buf in enumerate(per_g):
@@ -391,6 +397,9 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
             tr = v.trip
             if v.status == PENDING:
                 new.buffer[tr.origin, tr.dest, tr.group] += 1
+            elif v.status == NETWORK and v.target == "charge":
+                new.release[v.station, tr.dest, v.group, min(int(net.charging_steps[v.group]), S - 1)] += 1
+                heading[v.region] += 1
             elif v.status == NETWORK:
                 new.n[v.region, tr.dest, v.group] += 1
             elif v.status == QUEUE:
@@ -402,6 +411,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         new.exited = old.exited + tally["exited"]
         new.ev_requested = old.ev_requested + sum(1 for tr in self._by_step.get(step - 1, ()) if tr.group)
         new.connected = old.connected
+        self.driving = new.n.sum(axis=(1, 2)) + heading
         return new
 
     def _check(self) -> float:

@@ -323,8 +323,8 @@ def measure_level(net: Network, scenario: str | None, directory: str | Path, lay
     n, backlog, cut = [], [], ""
     with SumoPlant(scn) as plant:
         while plant.state.step < limit and not run_is_over(net, plant.scenario, plant.state):
-            rec = plant.step(cmd)
-            n.append(rec.density * net.length_km)
+            plant.step(cmd)
+            n.append(plant.driving.copy())
             backlog.append(plant.state.buffer.sum(axis=(1, 2)))  # uncontrolled: every waiting vehicle is SUMO's
             if plant.state.step % window == 0 and gridlocked(
                     _windows(np.array(n), window), _windows(np.array(plant.outflow), window), cut_windows,
