@@ -213,6 +213,30 @@ def test_perimeter_metering_holds_vehicles_at_the_boundary_streets(tmp_path):
         assert sum(t[out_of_1].sum() for t in plant.transfers[-3:]) >= held[-1]
 
 
+def test_a_gate_holds_no_vehicle_longer_than_its_hold_limit(tmp_path):
+    """A region its command never lets send: its gates release each vehicle after GATE_HOLD_LIMIT_STEPS steps,
+    as a red light ends, so a vehicle that has to cross a boundary the plan gives no flow is not held for good."""
+    from mfd_sim.sumo.metering import GATE_HOLD_LIMIT_STEPS
+
+    scn = scenario(tmp_path, shares=(1.0, 0.0, 0.0))
+    net = scn.net
+    meter = default_command(net)
+    out_of_1 = [e for e, (a, _) in enumerate(net.edges) if a == 0]
+    meter.route[out_of_1] = 0.0  # region 1 sends nothing on, ever
+    crossed, longest = [], []
+    with SumoPlant(scn) as plant:
+
+        def check(rec, _):
+            crossed.append(plant.transfers[-1][out_of_1].sum())
+            longest.append(max((plant.state.step - at for at in plant._gated_at.values()), default=0))
+
+        trace = run(plant, lambda st: Decision(meter), max_steps=60, on_step=check)
+        released = plant.counts["gate_hold_limit"]
+    assert max(longest) == GATE_HOLD_LIMIT_STEPS  # held up to the limit, never longer
+    assert released > 0 and sum(crossed) >= released  # each vehicle the limit released crossed, over the budget
+    assert trace.final_state.exited == len(scn.trips)  # every vehicle out: none held for good
+
+
 def _an_ev_on_its_way_to_charge(plant):
     """Step the default command until an EV drives, on a street, to its origin's station, with vehicles in that
     region's network (the EV itself counts on its charger): a command can meter the region; its id."""

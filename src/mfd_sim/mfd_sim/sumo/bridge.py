@@ -40,7 +40,8 @@ The command, step by step (`PlantCommand`'s shares):
   flow at the measured state (`sending_flow` of the network file's MFD); a vehicle
   arriving at a closed gate stops there (a red light) and keeps counting in its region;
   at the next step the gates let the held vehicles through, front first, as far as the
-  new budget goes.  With `metering="signals"` (`signals`) there are no gates: the
+  new budget goes, and any held for `GATE_HOLD_LIMIT_STEPS` (10) steps over it, as a red
+  light ends (`metering`).  With `metering="signals"` (`signals`) there are no gates: the
   junctions where those streets end shorten the streets' greens to the same budget, and
   a vehicle waits at their red light.  The draw of where a vehicle goes uses the shares
   renormalised.
@@ -115,6 +116,8 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self._gate_carry = np.zeros(len(net.edges))
         self._gated: list[deque] = [deque() for _ in range(len(net.edges))]  # vehicles held at each edge's gates
         self._gate_of: dict[str, int] = {}
+        self._gated_at: dict[str, int] = {}  # the step each held vehicle was stopped at its gate
+        self._let_through: dict[str, str] = {}  # vehicles the hold limit released, and their street
         self._gate_streets: dict[str, int] = {}  # boundary streets whose region edge has a budget this step
         self._shares_of: dict = {}  # this step's draw per (region, destination, group)
         self._ways: dict = {}  # street paths per (street, streets to go over, destination street)
@@ -129,7 +132,8 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self.region_km = np.zeros(R)
         self.region_visits = np.zeros(R)
         self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0, "stops_skipped_by_teleport": 0,
-                       "teleports": 0, "gate_errors": 0, "stops_lost": 0, "goals_skipped_by_teleport": 0}
+                       "teleports": 0, "gate_errors": 0, "stops_lost": 0, "goals_skipped_by_teleport": 0,
+                       "gate_hold_limit": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
                "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
                "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
@@ -316,7 +320,8 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
             if v.decide and road != v.wait_edge:
                 self._decide(vid, v)
             e = gates.get(road)
-            if e is not None and self._cross[e] >= self._budget[e] and vid not in self._gate_of:
+            if (e is not None and self._cross[e] >= self._budget[e] and vid not in self._gate_of
+                    and self._let_through.get(vid) != road):
                 self._close_gate(vid, road, e)
         for vid in self._odometers:
             if vehicles[vid].status == NETWORK:

@@ -5,8 +5,15 @@ of each boundary street out of a metered region that stops a vehicle when the bu
 is used up; or `signals` (`signals.SignalTiming`), the greens of those streets at the
 junctions they end at, shortened to the budget.
 
+A gate holds a vehicle for at most `GATE_HOLD_LIMIT_STEPS` steps, as a signal's red
+ends within its cycle: a vehicle stopped at the end of a boundary street has to cross
+it, and a command that gives that boundary no flow for long (nc's EVs outside the
+origins have no flow anywhere; a vehicle's fastest way to its destination street may
+dip into a neighbour) would otherwise hold it for good.  Such releases are counted
+(`counts["gate_hold_limit"]`).
+
 Mixed into `SumoPlant` (the rule: `bridge`); it works on the plant's book
-(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`) and its
+(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, `_gated_at`, `_let_through`) and its
 signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
 """
 
@@ -17,6 +24,8 @@ import numpy as np
 from mfd_model.command import PlantCommand, outflow_share_sum
 from mfd_model.laws import sending_flow
 from mfd_sim.sumo.fleet import EXITED, NETWORK, QUEUE_PARK_S
+
+GATE_HOLD_LIMIT_STEPS = 10  # the longest a gate holds a vehicle (the coordinator's station hold limit alike)
 
 METERING = ("gates", "signals")
 
@@ -57,11 +66,18 @@ class PerimeterMetering:
 
     def _open_gates(self) -> None:
         """At a step's start: let through, front first, as many gated vehicles as each edge's new budget."""
+        k = self.state.step
+        # a vehicle the hold limit let through crosses over the budget: its street is not gated for it again
+        self._let_through = {vid: road for vid, road in self._let_through.items() if self._street_of.get(vid) == road}
         for e, queue in enumerate(self._gated):
             n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
-            for _ in range(n):
+            overdue = sum(1 for vid in queue if k - self._gated_at[vid] >= GATE_HOLD_LIMIT_STEPS)  # the front
+            self.counts["gate_hold_limit"] += max(overdue - n, 0)
+            for i in range(max(n, overdue)):
                 vid = queue.popleft()
-                del self._gate_of[vid]
+                del self._gate_of[vid], self._gated_at[vid]
+                if i >= n:
+                    self._let_through[vid] = self._street_of.get(vid, "")
                 status = self.vehicles[vid].status
                 if status == EXITED:
                     continue
@@ -92,7 +108,7 @@ class PerimeterMetering:
                 return
         except self.ts.TraCIException:  # too close to stop: it crosses, over the budget
             return
-        self._gate_of[vid] = e
+        self._gate_of[vid], self._gated_at[vid] = e, self.state.step
         self._gated[e].append(vid)
 
     def _gate_stop(self, vid: str) -> int | None:
