@@ -120,7 +120,8 @@ def _teleport(text: str) -> float:
 
 def _levels(text: str) -> list:
     """Demand multiples S (spread evenly), S:W pairs (origins weighted W) and S:W:P (trips by pattern P)."""
-    from mfd_sim.sumo.calibration import PATTERNS  # imports SUMO, which --help does not need
+    from mfd_model.network import ConfigError
+    from mfd_sim.sumo.calibration import check_pattern  # imports SUMO, which --help does not need
 
     items = []
     for x in (x.strip() for x in text.split(",")):
@@ -134,8 +135,11 @@ def _levels(text: str) -> list:
             raise argparse.ArgumentTypeError(f"not a number or an S:W pair in {x!r} of {text!r}") from None
         if len(numbers) > 2 or not all(v > 0 for v in numbers):
             raise argparse.ArgumentTypeError(f"need positive demand multiples S, S:W pairs or S:W:P, got {x!r}")
-        if pattern is not None and pattern not in PATTERNS:
-            raise argparse.ArgumentTypeError(f"{x!r}: the pattern must be one of {', '.join(PATTERNS)}")
+        try:
+            if pattern is not None:
+                check_pattern(pattern)
+        except ConfigError as err:
+            raise argparse.ArgumentTypeError(f"{x!r}: {err}") from None
         items.append(numbers[0] if len(numbers) == 1 else (*numbers, pattern) if pattern else tuple(numbers))
     if not items:
         raise argparse.ArgumentTypeError(f"need at least one level, got {text!r}")

@@ -86,6 +86,13 @@ PATTERNS = ("spread", "neighbours")  # where a loading level's trips go (`loadin
 PATTERN_TAG = {"neighbours": "nb"}  # in a level's label and name; none for "spread"
 
 
+def check_pattern(pattern: str) -> str:
+    """`pattern` if it is one of `PATTERNS`, else a ConfigError naming them."""
+    if pattern not in PATTERNS:
+        raise ConfigError(f"levels: a level's pattern must be one of {', '.join(PATTERNS)}, got {pattern!r}")
+    return pattern
+
+
 @dataclass(frozen=True)
 class LoadingLevel:
     """`scale` x the scenario's demand, each of the scenario's origins sending `origin_weight` x another region's.
@@ -103,9 +110,7 @@ class LoadingLevel:
             raise ConfigError(f"levels: a level's scale must be a positive demand multiple, got {self.scale!r}")
         if not (isinstance(self.origin_weight, (int, float)) and self.origin_weight > 0):
             raise ConfigError(f"levels: a level's origin_weight must be positive, got {self.origin_weight!r}")
-        if self.pattern not in PATTERNS:
-            raise ConfigError(f"levels: a level's pattern must be one of {', '.join(PATTERNS)}, "
-                              f"got {self.pattern!r}")
+        check_pattern(self.pattern)
 
     @classmethod
     def of(cls, item) -> "LoadingLevel":
@@ -238,8 +243,7 @@ def loading_split(net: Network, origin_weight: float = 1.0, pattern: str = "spre
     puts all of the demand on the boundaries (on a signalised grid they still queue only
     once the entries saturate or the region ahead spills back: docs/sumo.md).
     """
-    if pattern not in PATTERNS:
-        raise ConfigError(f"levels: a level's pattern must be one of {', '.join(PATTERNS)}, got {pattern!r}")
+    check_pattern(pattern)
     R = net.n_regions
     rows = np.ones(R)
     rows[net.origins] = origin_weight
