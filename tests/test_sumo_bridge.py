@@ -214,8 +214,9 @@ def test_perimeter_metering_holds_vehicles_at_the_boundary_streets(tmp_path):
 
 
 def test_a_gate_holds_no_vehicle_longer_than_its_hold_limit(tmp_path):
-    """A region its command never lets send: its gates release each vehicle after GATE_HOLD_LIMIT_STEPS steps,
-    as a red light ends, so a vehicle that has to cross a boundary the plan gives no flow is not held for good."""
+    """A region its command never lets send: its shut boundaries let their held vehicles through every
+    GATE_HOLD_LIMIT_STEPS steps, as a red light ends, so a vehicle that has to cross a boundary the plan gives no
+    flow is not held for good."""
     from mfd_sim.sumo.metering import GATE_HOLD_LIMIT_STEPS
 
     scn = scenario(tmp_path, shares=(1.0, 0.0, 0.0))
@@ -232,7 +233,8 @@ def test_a_gate_holds_no_vehicle_longer_than_its_hold_limit(tmp_path):
 
         trace = run(plant, lambda st: Decision(meter), max_steps=60, on_step=check)
         released = plant.counts["gate_hold_limit"]
-    assert max(longest) == GATE_HOLD_LIMIT_STEPS  # held up to the limit, never longer
+    # a red of the limit from the first step the boundary was shut: held almost that long, never longer
+    assert GATE_HOLD_LIMIT_STEPS - 2 <= max(longest) <= GATE_HOLD_LIMIT_STEPS
     assert released > 0 and sum(crossed) >= released  # each vehicle the limit released crossed, over the budget
     assert trace.final_state.exited == len(scn.trips)  # every vehicle out: none held for good
 

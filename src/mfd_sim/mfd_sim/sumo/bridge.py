@@ -40,8 +40,9 @@ The command, step by step (`PlantCommand`'s shares):
   flow at the measured state (`sending_flow` of the network file's MFD); a vehicle
   arriving at a closed gate stops there (a red light) and keeps counting in its region;
   at the next step the gates let the held vehicles through, front first, as far as the
-  new budget goes, and any held for `GATE_HOLD_LIMIT_STEPS` (10) steps over it, as a red
-  light ends (`metering`).  With `metering="signals"` (`signals`) there are no gates: the
+  new budget goes; a boundary given no flow for `GATE_HOLD_LIMIT_STEPS` (10) steps in a
+  row lets all its held vehicles through, as a red light ends (`metering`).  With
+  `metering="signals"` (`signals`) there are no gates: the
   junctions where those streets end shorten the streets' greens to the same budget, and
   a vehicle waits at their red light.  The draw of where a vehicle goes uses the shares
   renormalised.
@@ -118,6 +119,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self._gate_of: dict[str, int] = {}
         self._gated_at: dict[str, int] = {}  # the step each held vehicle was stopped at its gate
         self._let_through: dict[str, str] = {}  # vehicles the hold limit released, and their street
+        self._shut_since = np.full(len(net.edges), np.inf)  # the first step of each edge's run of 0 budgets
         self._gate_streets: dict[str, int] = {}  # boundary streets whose region edge has a budget this step
         self._shares_of: dict = {}  # this step's draw per (region, destination, group)
         self._ways: dict = {}  # street paths per (street, streets to go over, destination street)

@@ -5,16 +5,18 @@ of each boundary street out of a metered region that stops a vehicle when the bu
 is used up; or `signals` (`signals.SignalTiming`), the greens of those streets at the
 junctions they end at, shortened to the budget.
 
-A gate holds a vehicle for at most `GATE_HOLD_LIMIT_STEPS` steps, as a signal's red
-ends within its cycle: a vehicle stopped at the end of a boundary street has to cross
-it, and a command that gives that boundary no flow for long (nc's EVs outside the
-origins have no flow anywhere; a vehicle's fastest way to its destination street may
-dip into a neighbour) would otherwise hold it for good.  Such releases are counted
+A boundary the command gives no flow (a budget of 0) for `GATE_HOLD_LIMIT_STEPS`
+steps in a row lets every vehicle held at its gates through, and its next red starts,
+as a signal's red ends within its cycle: a vehicle stopped at the end of a boundary
+street has to cross it, and a command that keeps that boundary shut (nc's EVs outside
+the origins have no flow anywhere; a vehicle's fastest way to its destination street
+may dip into a neighbour) would otherwise hold it for good.  A boundary with a budget,
+however small, is a queue that moves, and is held to it.  Such releases are counted
 (`counts["gate_hold_limit"]`).
 
 Mixed into `SumoPlant` (the rule: `bridge`); it works on the plant's book
-(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, `_gated_at`, `_let_through`) and its
-signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
+(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, `_gated_at`,
+`_shut_since`, `_let_through`) and its signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from mfd_model.command import PlantCommand, outflow_share_sum
 from mfd_model.laws import sending_flow
 from mfd_sim.sumo.fleet import EXITED, NETWORK, QUEUE_PARK_S
 
-GATE_HOLD_LIMIT_STEPS = 10  # the longest a gate holds a vehicle (the coordinator's station hold limit alike)
+GATE_HOLD_LIMIT_STEPS = 10  # the longest red of a boundary given no flow (the station hold limit alike)
 
 METERING = ("gates", "signals")
 
@@ -38,6 +40,8 @@ class PerimeterMetering:
         budget = self._budgets(cmd)
         if self.signals is None:
             self._budget = budget
+            shut = budget == 0.0
+            self._shut_since = np.where(shut, np.minimum(self._shut_since, self.state.step), np.inf)
             self._gate_streets = {b: e for b, e in self._boundary_of.items() if np.isfinite(budget[e])}
             self._open_gates()
         else:  # `_budget` stays unlimited: no vehicle is ever stopped by a gate
@@ -71,9 +75,13 @@ class PerimeterMetering:
         self._let_through = {vid: road for vid, road in self._let_through.items() if self._street_of.get(vid) == road}
         for e, queue in enumerate(self._gated):
             n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
-            overdue = sum(1 for vid in queue if k - self._gated_at[vid] >= GATE_HOLD_LIMIT_STEPS)  # the front
-            self.counts["gate_hold_limit"] += max(overdue - n, 0)
-            for i in range(max(n, overdue)):
+            if queue and k - self._shut_since[e] + 1 >= GATE_HOLD_LIMIT_STEPS:  # shut for the limit: all go
+                self.counts["gate_hold_limit"] += len(queue)
+                self._shut_since[e] = k + 1
+                n, over = 0, len(queue)
+            else:
+                over = 0
+            for i in range(n + over):
                 vid = queue.popleft()
                 del self._gate_of[vid], self._gated_at[vid]
                 if i >= n:
