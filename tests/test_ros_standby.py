@@ -113,7 +113,6 @@ def test_a_deactivated_primary_hands_over_at_once(ros):
     assert primary.status().values["active"] == "false"
 
 
-
 def test_a_command_only_the_standby_got_from_a_dying_primary_is_sent_again(ros):
     """A primary killed while publishing can reach the standby and not the simulator: the standby, which saw that
     step's command but no newer state, answers the step itself."""

@@ -224,12 +224,17 @@ def test_a_gate_holds_no_vehicle_longer_than_its_hold_limit(tmp_path):
     meter = default_command(net)
     out_of_1 = [e for e, (a, _) in enumerate(net.edges) if a == 0]
     meter.route[out_of_1] = 0.0  # region 1 sends nothing on, ever
-    crossed, longest = [], []
+    crossed, longest, gated_at = [], [], {}
     with SumoPlant(scn) as plant:
 
         def check(rec, _):
             crossed.append(plant.transfers[-1][out_of_1].sum())
-            longest.append(max((plant.state.step - at for at in plant._gated_at.values()), default=0))
+            for vid in list(gated_at):
+                if vid not in plant._gate_of:
+                    del gated_at[vid]
+            for vid in plant._gate_of:
+                gated_at.setdefault(vid, rec.step)
+            longest.append(max((plant.state.step - at for at in gated_at.values()), default=0))
 
         trace = run(plant, lambda st: Decision(meter), max_steps=60, on_step=check)
         released = plant.counts["gate_hold_limit"]

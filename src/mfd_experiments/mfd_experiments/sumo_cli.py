@@ -135,11 +135,11 @@ def _levels(text: str) -> list:
             raise argparse.ArgumentTypeError(f"not a number or an S:W pair in {x!r} of {text!r}") from None
         if len(numbers) > 2 or not all(v > 0 for v in numbers):
             raise argparse.ArgumentTypeError(f"need positive demand multiples S, S:W pairs or S:W:P, got {x!r}")
-        try:
-            if pattern is not None:
+        if pattern is not None:
+            try:
                 check_pattern(pattern)
-        except ConfigError as err:
-            raise argparse.ArgumentTypeError(f"{x!r}: {err}") from None
+            except ConfigError as err:
+                raise argparse.ArgumentTypeError(f"{x!r}: {err}") from None
         items.append(numbers[0] if len(numbers) == 1 else (*numbers, pattern) if pattern else tuple(numbers))
     if not items:
         raise argparse.ArgumentTypeError(f"need at least one level, got {text!r}")

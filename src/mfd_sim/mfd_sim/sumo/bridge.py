@@ -117,7 +117,6 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self._gate_carry = np.zeros(len(net.edges))
         self._gated: list[deque] = [deque() for _ in range(len(net.edges))]  # vehicles held at each edge's gates
         self._gate_of: dict[str, int] = {}
-        self._gated_at: dict[str, int] = {}  # the step each held vehicle was stopped at its gate
         self._let_through: dict[str, str] = {}  # vehicles the hold limit released, and their street
         self._shut_since = np.full(len(net.edges), np.inf)  # the first step of each edge's run of 0 budgets
         self._gate_streets: dict[str, int] = {}  # boundary streets whose region edge has a budget this step

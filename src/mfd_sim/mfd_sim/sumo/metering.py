@@ -15,8 +15,8 @@ however small, is a queue that moves, and is held to it.  Such releases are coun
 (`counts["gate_hold_limit"]`).
 
 Mixed into `SumoPlant` (the rule: `bridge`); it works on the plant's book
-(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, `_gated_at`,
-`_shut_since`, `_let_through`) and its signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
+(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, `_shut_since`,
+`_let_through`) and its signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
 """
 
 from __future__ import annotations
@@ -74,17 +74,17 @@ class PerimeterMetering:
         # a vehicle the hold limit let through crosses over the budget: its street is not gated for it again
         self._let_through = {vid: road for vid, road in self._let_through.items() if self._street_of.get(vid) == road}
         for e, queue in enumerate(self._gated):
-            n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
-            if queue and k - self._shut_since[e] + 1 >= GATE_HOLD_LIMIT_STEPS:  # shut for the limit: all go
+            shut_too_long = bool(queue) and k - self._shut_since[e] + 1 >= GATE_HOLD_LIMIT_STEPS
+            if shut_too_long:  # its budget is 0: all go, and the next red starts
                 self.counts["gate_hold_limit"] += len(queue)
                 self._shut_since[e] = k + 1
-                n, over = 0, len(queue)
+                n = len(queue)
             else:
-                over = 0
-            for i in range(n + over):
+                n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
+            for _ in range(n):
                 vid = queue.popleft()
-                del self._gate_of[vid], self._gated_at[vid]
-                if i >= n:
+                del self._gate_of[vid]
+                if shut_too_long:
                     self._let_through[vid] = self._street_of.get(vid, "")
                 status = self.vehicles[vid].status
                 if status == EXITED:
@@ -116,7 +116,7 @@ class PerimeterMetering:
                 return
         except self.ts.TraCIException:  # too close to stop: it crosses, over the budget
             return
-        self._gate_of[vid], self._gated_at[vid] = e, self.state.step
+        self._gate_of[vid] = e
         self._gated[e].append(vid)
 
     def _gate_stop(self, vid: str) -> int | None:
