@@ -108,6 +108,55 @@ def test_the_guide_prices_a_saturated_bottleneck_and_not_a_free_line():
     assert surcharge["free"]["buffer"].max() < 0.5 and surcharge["free"]["n"].max() < 0.5
 
 
+def _charger_bottleneck(chargers):
+    """The bottleneck below region 2's capacity with `chargers` there: an EV a minute, each for 5 minutes."""
+    scenarios = {"s": {"ramp_up_end_min": 10, "plateau_end_min": 60, "end_min": 80, "mean_veh_per_h": 600}}
+    return network_from_dict(line_dict(3, groups=EV5, sampling_time_s=60, max_run_min=300, scenarios=scenarios,
+                                       region={"chargers": 0.0, "queue": 0.0},
+                                       regions={2: {"q_c": 900.0, "chargers": chargers, "queue": 400.0}}))
+
+
+def test_the_guide_s_charger_price_is_the_optimum_s_derivative_in_the_station_s_chargers():
+    # 5 chargers would keep up with the EVs; 3 do not, so a charger more shortens the wait (no
+    # clearance bound: it counts the chargers too, at the guide's end)
+    fine = ProblemSettings(guide_period=5, guide_horizon=60, terminal_clearance=())
+    optimum, price = {}, None
+    for chargers in (3.0, 3.05):
+        guide = LongHorizonGuide(_charger_bottleneck(chargers), fine)
+        assert guide.update(_start(guide.cpb.net, guide.horizon), 0)
+        optimum[chargers] = guide.last.objective
+        if price is None:
+            price = guide.charger_price
+    w = np.asarray(guide.settings.stages, dtype=float)
+    assert price.shape == (len(w), 3) and (price >= 0).all()
+    # a charger more in every stage: the sum of its price over the stages' steps
+    saved = (optimum[3.0] - optimum[3.05]) / 0.05
+    assert saved > 10.0
+    assert w @ price[:, 1] == pytest.approx(saved, rel=1e-3)
+    free = LongHorizonGuide(_charger_bottleneck(20.0), fine)  # more than the EVs need: worth nothing
+    assert free.update(_start(free.cpb.net, free.horizon), 0)
+    assert free.charger_price[:, 1].max() < 1e-6
+
+
+def test_a_connection_pays_the_charger_price_for_the_steps_it_holds_its_charger_past_the_fine_horizon():
+    net = _charger_bottleneck(3.0)
+    guide = LongHorizonGuide(net, ProblemSettings(horizon=10, guide_period=5, guide_horizon=40))
+    assert guide.update(_start(net, guide.horizon), 0)
+    # stages (1, 5, 5, ...) from step 0 span the times (0, 1], (1, 6], (6, 11], (11, 16], ...;
+    # a price of k per step in stage k makes each step's share visible
+    guide.charger_price = np.zeros_like(guide.charger_price)
+    guide.charger_price[:, 1] = np.arange(len(guide.settings.stages), dtype=float)
+    lay = guide.cpb.layout
+    ev = int(np.nonzero(lay.ev_region_index == 1)[0][0])  # an EV layer of region 2 (5-step charges)
+    holding = guide._charger_holding(3)  # the fine horizon counts up to time 13
+    assert holding.shape == (10, len(lay.ev_layers))
+    # connected at step 3 + j it holds its charger up to time 8 + j: past 13 only for j > 5
+    expected = [0.0] * 6 + [3.0, 3.0 * 2, 3.0 * 3, 3.0 * 3 + 4.0]  # times 14, 15, 16 in stage 3, 17 in stage 4
+    assert holding[:, ev].tolist() == pytest.approx(expected)
+    assert holding[:, lay.ev_region_index != 1].max() == 0.0
+    assert guide.terminal_values(3)["terminal_charger"].tolist() == holding.tolist()
+
+
 def test_the_guide_is_re_solved_on_the_clock_and_refuses_stages_longer_than_a_charge():
     net = bottleneck(1500)
     guide = LongHorizonGuide(net, ProblemSettings(guide_period=5, guide_horizon=40))

@@ -14,6 +14,16 @@ count included; less that count it is the vehicle's cost-to-go.  The rolling
 LP's terminal value of a layer is its free-flow bound plus what the guide's
 cost-to-go exceeds the guide's own free-flow cost by (the capacity price),
 interpolated between the stage ends around the fine horizon's end.
+
+A vehicle's value does not see the charger an EV connected inside the fine
+horizon still holds after it.  Without a price on that, an EV waiting at the
+horizon's end costs the same whatever its charge, and the rolling LP loses the
+order that serves short charges first (heavy / nc: at step 100, 678 EVs of
+20-minute charges held at the origins against 487 of 40-minute ones, 138
+against 780 without the guide).  The dual of a station's charger bound at the
+end of guide stage k is what one charger more there would save
+(`charger_price`, per step of the stage), and a connection pays it for each
+step past the fine horizon that it holds its charger.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ import numpy as np
 from mfd_coordinator.lp.problem import TERMINAL_VALUES, CoordinatorProblem, LPParameters, build_problem
 from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
+from mfd_coordinator.lp.stages import stage_starts
 from mfd_coordinator.lp.terminal import shortest_charge
 from mfd_model.network import Network
 
@@ -66,6 +77,7 @@ class LongHorizonGuide:
         self.solved_at: int | None = None
         self.tried_at: int | None = None  # the last step a solve was attempted at, solved or not
         self._values: dict[str, np.ndarray] | None = None  # name -> (stages, size): cost-to-go after each stage end
+        self.charger_price: np.ndarray | None = None  # (stages, R): a station's charger in each stage, per step
         self.solves = 0
         self.failures = 0
         self.last = None  # the last solve's `SolveResult`
@@ -105,6 +117,9 @@ class LongHorizonGuide:
         # region from then on, counted from its release on (one count more)
         values["released_late"] = values["n"][:, self._released_layer] + 1.0
         self._values = {name: values[state] for name, state in TERMINAL_VALUES.items()}
+        # what a charger more at each stage's end would save (the dual of `chargers <= its number`),
+        # per step of the stage, so that a charger held for part of a stage pays that part
+        self.charger_price = np.maximum(-self.lp.bound_dual(res, "chargers"), 0.0) / counts
         return True
 
     def terminal_values(self, step: int) -> dict[str, np.ndarray]:
@@ -122,4 +137,19 @@ class LongHorizonGuide:
             value = (1 - w) * table[k - 1] + w * table[k]
             # the free-flow bound plus what the guide's capacities add to it
             out[name] = ff[state] + np.maximum(value - self._uncongested[state], 0.0)
+        out["terminal_charger"] = self._charger_holding(step)
         return out
+
+    def _charger_holding(self, step: int) -> np.ndarray:
+        """(K, V) what a connection in each fine stage pays for the charger it holds past the fine horizon."""
+        lay = self.cpb.layout
+        taus = self.cpb.net.charging_steps[lay.ev_group].astype(float)
+        # counted after step x at "time" x + 1: the fine LP counts its chargers up to time step + H,
+        # an EV connected at step c holds its charger up to time c + tau, a guide stage k of w_k
+        # steps spans the times (end_k - w_k, end_k]
+        since = float(step + self.fine.horizon)
+        until = step + stage_starts(self.fine.stages)[:, None] + taus[None, :]  # (K, V)
+        w = np.asarray(self.settings.stages, dtype=float)
+        ends = self.solved_at + np.cumsum(w)
+        held = np.clip(np.minimum(until[:, :, None], ends) - np.maximum(since, ends - w), 0.0, None)  # (K, V, stages)
+        return np.einsum("kvs,sv->kv", held, self.charger_price[:, lay.ev_region_index])

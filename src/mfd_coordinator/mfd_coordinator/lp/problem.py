@@ -79,6 +79,9 @@ class LPParameters:
     terminal_buffer: np.ndarray | None = None
     terminal_queue: np.ndarray | None = None
     terminal_release: np.ndarray | None = None
+    # (K, V) what a connection in stage k of EV layer v costs by holding its charger
+    # past the horizon (the guide's price of its station's chargers then); None: 0
+    terminal_charger: np.ndarray | None = None
 
 
 TERMINAL_VALUES = {"terminal_n": "n", "terminal_buffer": "buffer", "terminal_queue": "queue",
@@ -107,7 +110,7 @@ class CoordinatorProblem:
             value = getattr(values, name)
             if name == "send0" and value is None:
                 value = self.no_send_bound
-            if name == "on_charger_after" and value is None:
+            if name in ("on_charger_after", "terminal_charger") and value is None:
                 value = np.zeros(p.shape)
             if name in TERMINAL_VALUES and value is None:
                 value = self.free_flow_terminal[TERMINAL_VALUES[name]]
@@ -295,6 +298,8 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         in_system = (in_system + p["terminal_n"] @ n[H - 1] + p["terminal_buffer"] @ buf[H - 1]
                      + p["terminal_queue"] @ que[H - 1]
                      + p["terminal_release"] @ cp.sum(cp.multiply(late.astype(float), conn), axis=0))
+        p["terminal_charger"] = cp.Parameter(conn.shape, nonneg=True, name="terminal_charger")
+        tail = tail + p["terminal_charger"]
     elif settings.terminal_cost:
         # constants without a guide: the LP's data, and so its solutions where it has
         # several optima, stay those of the free-flow cost-to-go as measured

@@ -183,6 +183,9 @@ class SolveResult:
     # the equality rows' duals, d(optimum)/d(right-hand side) of cvxpy's stuffed
     # A x = b (route highs, when `LPSolver.keep_duals`): `LPSolver.equality_dual`
     row_duals: np.ndarray | None = None
+    # the columns' duals (reduced costs): for a column at a bound, d(optimum)/d(that bound)
+    # (`LPSolver.bound_dual`)
+    col_duals: np.ndarray | None = None
     # how the solution was found: "warm simplex", "cold simplex", "interior point",
     # "interior point after warm stall" / "... after cold stall" (route highs),
     # or the route's solver
@@ -266,6 +269,16 @@ class LPSolver:
         start, shape = self._eq_rows[constraint.id]
         size = int(np.prod(shape))
         return np.asarray(res.row_duals[start:start + size]).reshape(shape, order="F")
+
+    def bound_dual(self, res: SolveResult, name: str) -> np.ndarray:
+        """d(optimum)/d(bound) of variable `name`'s elements at a bound, 0 elsewhere, shaped like it, from `res`.
+
+        A constraint on one element alone (``var <= c``) is passed to HiGHS as the
+        column's bound, so its dual is the column's reduced cost.
+        """
+        if res.col_duals is None:
+            raise ValueError("bound_dual: the solve kept no duals (route highs with keep_duals)")
+        return self._unpack(res.col_duals)[name]
 
     def sizes(self) -> dict:
         return {
@@ -416,6 +429,7 @@ class LPSolver:
             res.values = self._unpack(np.asarray(solution.col_value))
             if self.keep_duals:  # equality rows are never singletons: rows 0..z-1 are kept in place
                 res.row_duals = np.asarray(solution.row_dual)[: self._z]
+                res.col_duals = np.asarray(solution.col_dual)
             if seed_warm and h.getInfo().basis_validity == 1:
                 self._highs = h
         return res
