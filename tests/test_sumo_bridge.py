@@ -165,40 +165,6 @@ def test_a_full_station_queues_evs_up_to_its_places(tmp_path):
     assert st.buffer.sum() + st.n.sum() + st.queue.sum() + st.release.sum() + st.exited == st.requested
 
 
-def queued_then_charged(plant):
-    """The EVs that parked in a queue and later on a charger: (seconds between the two) for each."""
-    return [v.charge_start_s - v.queued_s for v in plant.vehicles.values() if v.queued_s and v.charge_start_s >= 0]
-
-
-@pytest.mark.parametrize("connect", [1.0, 0.0])
-def test_an_ev_that_reaches_its_queue_beside_a_free_charger_connects_as_an_arrival(tmp_path, connect):
-    # sent to the queue while every charger was taken, it finds one free when it gets there: the model
-    # connects the command's `connect` share of a station's arrivals at once, so the queue is not where
-    # it waits for a release the command does not give (none here)
-    scn = build_scenario(small_net(chargers=6, queue=20, shares=(0.0, 0.5, 0.5), mean_veh_per_h=1500),
-                         "short", tmp_path, LAYOUT, seed=5)
-    cmd = default_command(scn.net)
-    cmd.queue_release[:] = 0.0
-    cmd.connect[:] = connect
-    with SumoPlant(scn) as plant:
-
-        def check(rec, _):
-            _, _, charging, queued = sumo_view(scn)
-            assert np.array_equal(queued, plant.state.queue.sum(axis=(1, 2)))
-            assert np.array_equal(charging + heading_to_chargers(plant, scn.net.n_regions),
-                                  plant.state.release.sum(axis=(1, 2, 3)))
-
-        trace = run(plant, lambda _: Decision(cmd), max_steps=40, on_step=check)
-        waits = queued_then_charged(plant)
-        on_arrival = plant.counts.get("connected_on_arrival", 0)
-    assert max(r.queue.max() for r in trace.records) > 0  # the chargers were full now and then
-    if connect:
-        assert on_arrival > 0 and len(waits) == on_arrival
-        assert max(waits) < 60  # from the queue's place straight on to the charger, not a step later
-    else:  # none connects at once, and no release was commanded: whoever queued stays queued
-        assert on_arrival == 0 and waits == []
-
-
 def test_the_bridge_state_and_forecast_validate_against_the_schemas(tmp_path):
     scn = scenario(tmp_path)
     net = scn.net

@@ -134,7 +134,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self.region_visits = np.zeros(R)
         self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0, "stops_skipped_by_teleport": 0,
                        "teleports": 0, "gate_errors": 0, "stops_lost": 0, "goals_skipped_by_teleport": 0,
-                       "gate_hold_limit": 0, "connected_on_arrival": 0}
+                       "gate_hold_limit": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
                "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
                "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]

@@ -25,7 +25,6 @@ class _Veh:
     wait_edge: str = ""  # decision deferred until it leaves this street
     target: str = ""  # "exit", "edge", "charge", "queue"
     station: int = -1
-    draw: float | None = None  # its "connect at once" draw at the station it was sent to, once it found a charger free
     goal: int = -1  # the region a vehicle routed to a neighbour is sent to
     release_s: float = 0.0
     queued_s: float = 0.0

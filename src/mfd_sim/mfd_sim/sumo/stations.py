@@ -55,40 +55,20 @@ class ChargingStations:
             self.state.connected += 1
         elif v.target == "queue":
             self._queue_held[r] -= 1
+            self._queued[r].append(v.trip.vid)
             v.status, v.queued_s = QUEUE, self.sim_time_s
-            # it chose its queue place when it was sent here, often minutes ago; the model judges an
-            # arrival at the station under the command in force then: its own draw against that
-            # command's connect share, for a charger that the queue's releases leave free
-            if self._free_chargers(r) > self._releases_due(r) and self._draws_connect(v):
-                self._to_charger(v.trip.vid, v)
-                self.counts["connected_on_arrival"] += 1
-            else:
-                self._queued[r].append(v.trip.vid)
 
     def _release_queues(self) -> None:
         for r, q in enumerate(self._queued):
             while q and self._free_chargers(r) > 0 and self._release_budget[r] >= 1.0 - 1e-9:
                 vid = q.popleft()
+                v = self.vehicles[vid]
                 self._release_budget[r] -= 1.0
-                self._to_charger(vid, self.vehicles[vid])
-
-    def _draws_connect(self, v: _Veh) -> bool:
-        """Whether `v` connects at once at its station under the command in force (one draw per visit)."""
-        if v.draw is None:  # it found no free charger when it was sent: it draws at the first it finds
-            v.draw = float(self._rng.random())
-        return v.draw < self._cmd.connect[v.station, v.trip.dest, v.group]
-
-    def _releases_due(self, r: int) -> int:
-        """How many of r's queued EVs this step's release budget still lets go."""
-        return min(len(self._queued[r]), int(self._release_budget[r] + 1e-9))
-
-    def _to_charger(self, vid: str, v: _Veh) -> None:
-        """A parked, queued EV on to a charger of its station, held for it."""
-        self.ts.vehicle.setParkingAreaStop(vid, self.scn.charger_id(v.station),
-                                           duration=self.net.charging_steps[v.group] * self._ts)
-        self.ts.vehicle.resume(vid)
-        v.status, v.target = NETWORK, "charge"
-        self._chargers_held[v.station] += 1
+                self.ts.vehicle.setParkingAreaStop(vid, self.scn.charger_id(r),
+                                                   duration=self.net.charging_steps[v.group] * self._ts)
+                self.ts.vehicle.resume(vid)
+                v.status, v.target = NETWORK, "charge"
+                self._chargers_held[r] += 1
 
     def _free_chargers(self, r: int) -> int:
         return int(round(self.net.chargers[r])) - len(self._on_chargers[r]) - int(self._chargers_held[r])
@@ -97,8 +77,7 @@ class ChargingStations:
         """Send an EV to its region's station: a charger held for it, else a queue place; False if neither."""
         r, d, g = v.region, v.trip.dest, v.group
         station_edge = self.scn.station_edge[r]
-        draw = float(self._rng.random()) if self._free_chargers(r) > 0 else None
-        if draw is not None and draw < self._cmd.connect[r, d, g]:
+        if self._free_chargers(r) > 0 and self._rng.random() < self._cmd.connect[r, d, g]:
             target, place, duration = "charge", self.scn.charger_id(r), self.net.charging_steps[g] * self._ts
         elif len(self._queued[r]) + self._queue_held[r] < int(round(self.net.queue[r])):
             target, place, duration = "queue", self.scn.queue_id(r), QUEUE_PARK_S
@@ -111,7 +90,7 @@ class ChargingStations:
         except self.ts.TraCIException:  # too close to stop: it is turned back
             v.target = ""
             return False
-        v.target, v.station, v.draw = target, r, draw
+        v.target, v.station = target, r
         if target == "charge":
             self._chargers_held[r] += 1
         else:
