@@ -157,6 +157,27 @@ def test_a_connection_pays_the_charger_price_for_the_steps_it_holds_its_charger_
     assert guide.terminal_values(3)["terminal_charger"].tolist() == holding.tolist()
 
 
+def test_the_rolling_lp_charges_a_connection_its_holding_price():
+    # the price enters the fine LP's objective once per EV connected: a small one moves the
+    # optimum by its size times the connections it prices (the plan stays at the same vertex)
+    net = _charger_bottleneck(3.0)
+    settings = ProblemSettings(horizon=10, guide_period=5, guide_horizon=40)
+    lp = LPSolver(build_problem(net, settings))
+    values = _start(net, settings.horizon)
+    lay = build_problem(net, ProblemSettings(horizon=1)).layout
+    values.queue0 = values.queue0 + 4.0 * (lay.ev_region_index == 1)  # EVs waiting at region 2's station
+    base = lp.solve(values)
+    assert base.ok
+    conn = base.values["connect"]
+    k, v = np.unravel_index(np.argmax(conn), conn.shape)
+    assert conn[k, v] > 0.5
+    price = np.zeros(conn.shape)
+    price[k, v] = 1e-3
+    priced = lp.solve(dataclasses.replace(values, terminal_charger=price))
+    assert priced.ok
+    assert priced.objective - base.objective == pytest.approx(1e-3 * conn[k, v], rel=1e-3)
+
+
 def test_the_guide_is_re_solved_on_the_clock_and_refuses_stages_longer_than_a_charge():
     net = bottleneck(1500)
     guide = LongHorizonGuide(net, ProblemSettings(guide_period=5, guide_horizon=40))
