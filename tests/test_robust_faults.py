@@ -130,14 +130,17 @@ def test_a_standby_takes_over_a_killed_or_frozen_primary_within_the_step(setup, 
     The simulator waits for every step's command: the standby's first command
     must answer the step the primary left, no step runs on a held or the
     default command, no step is answered twice (a continued primary stands
-    by), and the trajectory is the fault-free one (the standby solved every
-    state too).
+    by), and the trajectory is the fault-free one (the standby solved the
+    states too), to the LP's tolerance: on a busy machine a standby slower
+    than the primary skips a state superseded while it solved, so its warm
+    start differs and it may stop at another optimal vertex (once in a CI run
+    under load: a total time spent 3.5e-14 % off).
     """
     rep = rb.run_coordinator_fault(setup, scenario, down_steps=7)
-    assert_sound(rep, 0.0)
+    assert_sound(rep, 1e-9)
     assert rep.sources == {"fresh": rep.steps}
     assert rep.faults["steps_without_coordinator"] == 0 and rep.faults["steps_answered_twice"] == 0
-    assert rep.trajectory_equals_fault_free
+    assert rep.trajectory_within_solver_tolerance, rep.trajectory_difference
 
 
 @pytest.mark.parametrize("mode, count", [("time-limit", 3), ("infeasible", 3), ("exception", H + 2)])

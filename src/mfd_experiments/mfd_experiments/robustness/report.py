@@ -12,6 +12,7 @@ from mfd_model.runner import everyone_exited
 from mfd_model.state import StepRecord, trajectory_difference
 
 FAULT_KEYS = ("dropped", "delayed", "kills", "freezes", "failed_solves", "restarts")  # what counts as an injected fault
+SOLVER_TOLERANCE_VEH = 1e-6  # HiGHS's primal feasibility tolerance is 1e-7, in vehicles per layer and step
 METRIC_KEYS = ("avg_total_min", "avg_travel_min", "avg_waiting_min", "total_time_spent_veh_h", "max_buffer_veh")
 
 
@@ -33,6 +34,10 @@ class RunReport:
     fallback_detail: str = ""
     per_step: list = field(default_factory=list)  # [step, source, valid_from_step of the applied command or None]
     trajectory_equals_fault_free: bool = False  # every step record equals the fault-free run's (to 1e-9)
+    # ... to the LP's own tolerance: a coordinator whose warm start came by other states (a standby that skipped
+    # a state superseded while it solved) may stop at another optimal vertex, equal to the solver's tolerances
+    trajectory_within_solver_tolerance: bool = False
+    trajectory_difference: str = ""  # where it first differs from the fault-free run by more than 1e-9
     metrics: dict = field(default_factory=dict)
     degradation_pct: dict = field(default_factory=dict)
     wall_time_s: float = 0.0
@@ -65,7 +70,10 @@ def finish_report(rep: RunReport, net: Network, records: list[StepRecord], basel
     rep.vehicles_lost = conservation_gap(records)
     rep.conservation_max_rel_error = m.conservation_max_rel_error
     rep.steps_consecutive = [r.step for r in records] == list(range(len(records)))
-    rep.trajectory_equals_fault_free = trajectory_difference(records, baseline.records) is None
+    rep.trajectory_difference = trajectory_difference(records, baseline.records) or ""
+    rep.trajectory_equals_fault_free = not rep.trajectory_difference
+    rep.trajectory_within_solver_tolerance = (
+        trajectory_difference(records, baseline.records, SOLVER_TOLERANCE_VEH) is None)
     rep.all_exited = bool(records) and everyone_exited(m.vehicles_requested - m.vehicles_exited, m.vehicles_requested)
     bm = baseline.metrics.as_dict()
     rep.degradation_pct = {k: pct(rep.metrics[k], bm[k]) for k in METRIC_KEYS}
