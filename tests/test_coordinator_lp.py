@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from lp_evaluator import check_plan, next_hops
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import ZERO_FLOW, PlannedCommands
-from mfd_coordinator.lp.problem import LPParameters, build_problem
+from mfd_coordinator.lp.problem import LPParameters, build_problem, unplanned_layers
 from mfd_coordinator.lp.settings import CLEARANCE, STRATEGIES, ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_coordinator.lp.terminal import clearance_cuts
@@ -458,6 +458,38 @@ def test_default_case_plans_satisfy_every_constraint(loaded_default, strategy):
         # (EVs the default command let travel sit outside the origins in this loaded
         # state: nc plans them no flow, so their zero-flow share is "charge here")
         assert max(float(c.route[:, :, 1:].max()) for c in cmds) == 0.0
+
+
+def test_nc_sends_its_evs_outside_the_origins_to_the_station_where_they_are(loaded_default):
+    """nc has no variable for an EV outside the origins: its commands give such layers the default command's
+    shares (charge here), not the LP's zeros, which the plant would execute as a hold for good."""
+    net, sc, loaded = loaded_default
+    R, D, G = loaded.n.shape
+    non_origin = ~np.isin(np.arange(R), net.origins)
+    n = loaded.n.copy()
+    n[np.nonzero(non_origin)[0][:3], 0, 1] += 5.0  # as a street path that dips into a neighbour leaves them
+    s = state_with(net, n=n, buffer=loaded.buffer, queue=loaded.queue, release=loaded.release)
+    s.step = loaded.step
+    res, par, cpb = solve(net, s, 6, forecast=demand_series(net, sc, s.step, 6), strategy="nc", transfer_cost=1e-3)
+    assert res.ok, res.status
+    unplanned = unplanned_layers(net, cpb.layout, "nc").reshape(R, D, G)
+    assert unplanned[non_origin, :, 1:].all() and unplanned.sum() == non_origin.sum() * D * (G - 1)
+    for strategy in ("proposed", "wdm", "sp"):
+        assert not unplanned_layers(net, cpb.layout, strategy).any()
+    send = sending_flow(net, s.n)
+    here = unplanned & (send > 1e-6)
+    assert here.sum() == 3
+    held = plan_commands(net, cpb.layout, res.values, par, steps=1)[0]
+    assert held.charge[here].max() == 0.0  # what the LP alone says
+    cmd = plan_commands(net, cpb.layout, res.values, par, steps=1, unplanned=unplanned.ravel())[0]
+    assert (cmd.charge[here] == 1.0).all() and (cmd.connect[unplanned] == 1.0).all()
+    assert (cmd.queue_release[unplanned] == 1.0).all()
+    planned = ~unplanned
+    assert np.array_equal(cmd.charge[planned], held.charge[planned]) and np.array_equal(cmd.route, held.route)
+    plant = Plant(net, state=s)
+    plant.step(cmd, demand=demand_series(net, sc, s.step, 1)[0])
+    # nothing flows into those layers under nc (its EVs never cross): each lost its whole sending flow
+    np.testing.assert_allclose(plant.state.n[unplanned], (s.n - send)[unplanned], atol=1e-9)
 
 
 def test_default_case_interior_point_plan_and_hard_fulfilment(loaded_default):

@@ -213,35 +213,33 @@ def test_perimeter_metering_holds_vehicles_at_the_boundary_streets(tmp_path):
         assert sum(t[out_of_1].sum() for t in plant.transfers[-3:]) >= held[-1]
 
 
-def test_a_gate_holds_no_vehicle_longer_than_its_hold_limit(tmp_path):
-    """A region its command never lets send: its shut boundaries let their held vehicles through every
-    GATE_HOLD_LIMIT_STEPS steps, as a red light ends, so a vehicle that has to cross a boundary the plan gives no
-    flow is not held for good."""
-    from mfd_sim.sumo.metering import GATE_HOLD_LIMIT_STEPS
-
+def test_a_shut_boundary_holds_the_vehicles_sent_over_it_for_as_long_as_it_stays_shut(tmp_path):
+    """A region its command never lets send: its gates stop only vehicles sent over their own boundary, and hold
+    them with no time limit (sp's plan keeps a boundary shut while the region ahead is full); the default command
+    then lets everyone out."""
     scn = scenario(tmp_path, shares=(1.0, 0.0, 0.0))
     net = scn.net
     meter = default_command(net)
     out_of_1 = [e for e, (a, _) in enumerate(net.edges) if a == 0]
-    meter.route[out_of_1] = 0.0  # region 1 sends nothing on, ever
-    crossed, longest, gated_at = [], [], {}
+    meter.route[out_of_1] = 0.0  # region 1 sends nothing on
+    gated_at, longest = {}, []
     with SumoPlant(scn) as plant:
 
         def check(rec, _):
-            crossed.append(plant.transfers[-1][out_of_1].sum())
-            for vid in list(gated_at):
-                if vid not in plant._gate_of:
-                    del gated_at[vid]
-            for vid in plant._gate_of:
+            for vid, e in plant._gate_of.items():
+                v = plant.vehicles[vid]
+                assert v.target == "edge" and v.sent_over == e and e in out_of_1, (vid, v.target, v.sent_over, e)
                 gated_at.setdefault(vid, rec.step)
-            longest.append(max((plant.state.step - at for at in gated_at.values()), default=0))
+            # none let through while the boundary is shut: a vehicle leaves its gate only as SUMO teleports it
+            # out of the queue behind the gate
+            passed = set(gated_at) - set(plant._gate_of)
+            assert len(passed) == plant.counts["gates_passed"] <= plant.counts["teleports"]
+            longest.append(max((rec.step - at for at in gated_at.values()), default=0))
 
-        trace = run(plant, lambda st: Decision(meter), max_steps=60, on_step=check)
-        released = plant.counts["gate_hold_limit"]
-    # a red of the limit from the first step the boundary was shut: held almost that long, never longer
-    assert GATE_HOLD_LIMIT_STEPS - 2 <= max(longest) <= GATE_HOLD_LIMIT_STEPS
-    assert released > 0 and sum(crossed) >= released  # each vehicle the limit released crossed, over the budget
-    assert trace.final_state.exited == len(scn.trips)  # every vehicle out: none held for good
+        run(plant, lambda st: Decision(meter), max_steps=30, on_step=check)
+        assert max(longest) >= 20 and len(gated_at) >= 5
+        trace = run(plant, None)
+    assert trace.final_state.exited == len(scn.trips)
 
 
 def _an_ev_on_its_way_to_charge(plant):
@@ -294,20 +292,23 @@ def test_a_gate_on_a_later_pass_of_its_street_never_strands_an_ev(tmp_path):
     assert trace.final_state.exited == len(scn.trips) and plant.counts["ev_exited_uncharged"] == 0
 
 
-def test_opening_a_gate_takes_away_its_own_stop_only(tmp_path):
+def test_an_ev_whose_way_to_its_station_dips_into_a_neighbour_is_not_gated(tmp_path):
+    """A gate stops only the vehicles sent over its boundary: an EV whose way to its own region's station leaves the
+    region over a shut boundary street and comes back crosses it, and charges there."""
     scn = scenario(tmp_path, shares=(0.0, 0.5, 0.5))
     with SumoPlant(scn) as plant:
         vid = _an_ev_on_its_way_to_charge(plant)
         v, r = plant.vehicles[vid], plant.vehicles[vid].station
         b = _out_and_back(plant, vid)
-        libsumo.vehicle.moveTo(vid, f"{b}_0", 10.0)
-        libsumo.vehicle.setSpeed(vid, 0.0)  # gated, still on its way to the gate at the step's end
-        plant.step(_closing(scn.net, r))
-        assert vid in plant._gate_of
-        libsumo.vehicle.replaceStop(vid, 0, "")  # the gate's stop gone, as when a teleport jumps over it
-        libsumo.vehicle.setSpeed(vid, -1)
+        shut, first = _closing(scn.net, r), len(v.regions)
+        for _ in range(15):
+            plant.step(shut)
+            assert vid not in plant._gate_of and plant._budget[plant._boundary_of[b]] == 0.0
+            if v.charged_at == r:
+                break
+        assert v.charged_at == r, (v.status, v.regions)
+        assert v.regions[-1] == r and any(x != r for x in v.regions[first:])  # out over b and back
         trace = run(plant, None)
-    assert v.charged_at == r, (v.status, v.regions)  # its station's stop was kept
     assert trace.final_state.exited == len(scn.trips) and plant.counts["ev_exited_uncharged"] == 0
 
 

@@ -26,7 +26,7 @@ import numpy as np
 from mfd_coordinator.lp.guide import LongHorizonGuide
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
-from mfd_coordinator.lp.problem import CoordinatorProblem, build_problem
+from mfd_coordinator.lp.problem import CoordinatorProblem, build_problem, unplanned_layers
 from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver, SolverSettings
 from mfd_model.command import connecting_at, default_command
@@ -110,6 +110,7 @@ class Coordinator:
         self.station_hold_limit = checked_hold_limit(station_hold_limit)
         t = time.perf_counter()
         self.cpb = build_problem(net, self.settings)
+        self._unplanned = unplanned_layers(net, self.cpb.layout, self.settings.strategy)
         self.lp = make_solver(self.cpb, solver)
         # the guide's solves have no plan to fall back on but its last prices: the
         # fine LP's settings, with the clock as in an offline run only a guard
@@ -158,7 +159,7 @@ class Coordinator:
         try:
             cmds = PlannedCommands.from_solution(
                 self.net, self.cpb.layout, flows, values,
-                admit_all=self.settings.strategy == "wdm", execution=self.execution,
+                admit_all=self.settings.strategy == "wdm", execution=self.execution, unplanned=self._unplanned,
             )
         except ValueError as err:  # a plan that cannot be turned into a valid command is a failure
             st.solver_status = f"bad plan: {err}"

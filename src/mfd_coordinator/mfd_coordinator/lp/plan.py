@@ -47,7 +47,7 @@ import numpy as np
 
 from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters
-from mfd_model.command import PlantCommand, clamped_command, validate_command
+from mfd_model.command import PlantCommand, clamped_command, default_command, validate_command
 from mfd_model.laws import sending_flow
 from mfd_model.network import Network
 from mfd_model.state import PlantState
@@ -111,7 +111,7 @@ class PlannedCommands(Sequence):
     """
 
     def __init__(self, net: Network, lay: IndexMap, flows: dict, basis: dict, execution: str, admit_all: bool,
-                 predicted: np.ndarray | None = None, guard: bool = True):
+                 predicted: np.ndarray | None = None, guard: bool = True, unplanned: np.ndarray | None = None):
         if execution not in EXECUTIONS:
             raise ValueError(f"execution: {execution!r} (one of {', '.join(EXECUTIONS)})")
         self.net = net
@@ -124,6 +124,9 @@ class PlannedCommands(Sequence):
         self._guard = guard and predicted is not None
         self.execution = execution
         self._admit_all = admit_all
+        # (M,) layers the LP has no variable for (`problem.unplanned_layers`): the default command's shares
+        self._unplanned = unplanned if unplanned is not None and unplanned.any() else None
+        self._default = default_command(net) if self._unplanned is not None else None
         self._cache: dict[int, PlantCommand] = {}
 
     @property
@@ -245,10 +248,25 @@ class PlannedCommands(Sequence):
             queue_release=queue_release.reshape(R, D, G),
             connect=connect.reshape(R, D, G),
         )
+        if self._unplanned is not None:
+            cmd = self._default_where_unplanned(cmd)
         # shares above 1 (the plan sends more than the basis has) are scaled
         # down, the solver's float dust clipped; then the command is exact
         cmd = clamped_command(net, cmd)
         validate_command(net, cmd)
+        return cmd
+
+    def _default_where_unplanned(self, cmd: PlantCommand) -> PlantCommand:
+        """`cmd` with the default command's shares in the layers the LP has no variable for.
+
+        The LP can only say 0 for them, which a plant would execute as a hold for good.
+        """
+        lay, dflt, m = self._lay, self._default, self._unplanned
+        cells = m.reshape(lay.R, lay.D, lay.G)
+        edge_cells = m[lay.edge_layer_src].reshape(lay.E, lay.D, lay.G)
+        cmd.route[edge_cells] = dflt.route[edge_cells]
+        for name in ("charge", "connect", "queue_release"):
+            getattr(cmd, name)[cells] = getattr(dflt, name)[cells]
         return cmd
 
     @classmethod
@@ -262,6 +280,7 @@ class PlannedCommands(Sequence):
         steps: int | None = None,
         execution: str = "predicted",
         guard: bool = True,
+        unplanned: np.ndarray | None = None,
     ) -> "PlannedCommands":
         """Commands for the first `steps` (default all) planned steps of an LP solution, built lazily.
 
@@ -284,6 +303,6 @@ class PlannedCommands(Sequence):
             "demand": params.demand[:steps],
         }
         predicted = np.maximum(values["n"][:steps], 0.0) @ lay.layer_region.T
-        cmds = cls(net, lay, flows, basis, execution, admit_all, predicted, guard)
+        cmds = cls(net, lay, flows, basis, execution, admit_all, predicted, guard, unplanned)
         cmds[0]  # noqa: B018 -- the command applied now is checked when the plan is made
         return cmds

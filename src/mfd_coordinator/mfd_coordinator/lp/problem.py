@@ -138,6 +138,27 @@ def restricted_columns(net: Network, lay: IndexMap, strategy: str) -> tuple[np.n
     return np.nonzero(no_edge)[0], np.nonzero(no_charge)[0]
 
 
+def unplanned_layers(net: Network, lay: IndexMap, strategy: str) -> np.ndarray:
+    """(M,) layers with no outflow column under `strategy`: nothing the plan says applies to their vehicles.
+
+    Only nc has them, its EVs outside the origins (they may neither cross nor charge
+    there). The model's plant never has such a vehicle, a microscopic one may (a street
+    path to the origin's station that dips into a neighbour, a teleport): the plan's
+    commands give these layers the default command's shares (`plan.PlannedCommands`),
+    nc's rule itself, an EV charging at the station of the region it is in.
+    """
+    no_edge, no_charge = restricted_columns(net, lay, strategy)
+    columns = np.zeros(lay.M)
+    allowed_edge = np.ones(lay.E * lay.D * lay.G, dtype=bool)
+    allowed_edge[no_edge] = False
+    np.add.at(columns, lay.edge_layer_src[allowed_edge], 1.0)
+    allowed_charge = np.ones(len(lay.ev_layers), dtype=bool)
+    allowed_charge[no_charge] = False
+    np.add.at(columns, lay.ev_layers[allowed_charge], 1.0)
+    columns[lay.exit_layers] += 1.0
+    return columns == 0
+
+
 def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem:
     """The LP of docs/model.md §4 for `net`, compiled once, with the measured state and forecast as parameters.
 

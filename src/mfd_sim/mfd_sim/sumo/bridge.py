@@ -40,8 +40,8 @@ The command, step by step (`PlantCommand`'s shares):
   flow at the measured state (`sending_flow` of the network file's MFD); a vehicle
   arriving at a closed gate stops there (a red light) and keeps counting in its region;
   at the next step the gates let the held vehicles through, front first, as far as the
-  new budget goes; a boundary given no flow for `GATE_HOLD_LIMIT_STEPS` (10) steps in a
-  row lets all its held vehicles through, as a red light ends (`metering`).  With
+  new budget goes.  A gate stops only the vehicles sent over its boundary, not one whose
+  street path elsewhere dips into the neighbour (`metering`).  With
   `metering="signals"` (`signals`) there are no gates: the
   junctions where those streets end shorten the streets' greens to the same budget, and
   a vehicle waits at their red light.  The draw of where a vehicle goes uses the shares
@@ -117,8 +117,6 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self._gate_carry = np.zeros(len(net.edges))
         self._gated: list[deque] = [deque() for _ in range(len(net.edges))]  # vehicles held at each edge's gates
         self._gate_of: dict[str, int] = {}
-        self._let_through: dict[str, str] = {}  # vehicles the hold limit released, and their street
-        self._shut_since = np.full(len(net.edges), np.inf)  # the first step of each edge's run of 0 budgets
         self._gate_streets: dict[str, int] = {}  # boundary streets whose region edge has a budget this step
         self._shares_of: dict = {}  # this step's draw per (region, destination, group)
         self._ways: dict = {}  # street paths per (street, streets to go over, destination street)
@@ -134,7 +132,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self.region_visits = np.zeros(R)
         self.counts = {"ev_exited_uncharged": 0, "route_errors": 0, "deferred": 0, "stops_skipped_by_teleport": 0,
                        "teleports": 0, "gate_errors": 0, "stops_lost": 0, "goals_skipped_by_teleport": 0,
-                       "gate_hold_limit": 0}
+                       "gates_passed": 0}
         cmd = [str(sumo_binary("sumo")), "-n", str(scn.net_file), "-a", str(scn.additional_file),
                "--step-length", "1", "--begin", "0", "--seed", str(self._seed), "--no-step-log", "true",
                "--no-warnings", "true", "--time-to-teleport", str(teleport_s), *extra_args]
@@ -321,8 +319,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
             if v.decide and road != v.wait_edge:
                 self._decide(vid, v)
             e = gates.get(road)
-            if (e is not None and self._cross[e] >= self._budget[e] and vid not in self._gate_of
-                    and self._let_through.get(vid) != road):
+            if e is not None and e == v.sent_over and self._cross[e] >= self._budget[e] and vid not in self._gate_of:
                 self._close_gate(vid, road, e)
         for vid in self._odometers:
             if vehicles[vid].status == NETWORK:
@@ -361,6 +358,8 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         if r == v.region:
             return
         self._left(vid, v)
+        if vid in self._gate_of:  # it did not stop at its gate (a teleport, or too late to brake): it crossed
+            self._passed_gate(vid)
         e = self._edge_of.get((v.region, r))
         if e is not None:  # else a teleport jumped over a region
             self._cross[e] += 1

@@ -26,6 +26,7 @@ class _Veh:
     target: str = ""  # "exit", "edge", "charge", "queue"
     station: int = -1
     goal: int = -1  # the region a vehicle routed to a neighbour is sent to
+    sent_over: int = -1  # the region edge it was sent over to `goal` (its gates'), -1 if not sent to a neighbour
     release_s: float = 0.0
     queued_s: float = 0.0
     regions: list = field(default_factory=list)  # regions passed, in order (for tests and figures)

@@ -19,6 +19,7 @@ class RouteGuidance:
     def _decide(self, vid: str, v: _Veh) -> None:
         net, r = self.net, v.region
         edges = self._edges_from[r]
+        v.sent_over = -1
         weights, cdf = self._shares(r, v.trip.dest, v.group)
         choice = self._pick(cdf)
         ok = False
@@ -38,10 +39,11 @@ class RouteGuidance:
                 j = int(net.edges[edges[choice], 1])
                 ok = self._route(vid, v, self.scn.boundary_edges[(r, j)], "edge")
                 v.goal = j
+                v.sent_over = int(edges[choice]) if ok else -1
         if ok:
             v.decide, v.wait_edge = False, ""
         else:  # it cannot turn onto the chosen street from here: try on its next street
-            v.wait_edge, v.target = v.edge, ""
+            v.wait_edge, v.target, v.sent_over = v.edge, "", -1
             self.counts["deferred"] += 1
 
     def _shares(self, r: int, d: int, g: int) -> tuple[np.ndarray, np.ndarray]:

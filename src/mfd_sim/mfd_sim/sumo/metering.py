@@ -5,18 +5,18 @@ of each boundary street out of a metered region that stops a vehicle when the bu
 is used up; or `signals` (`signals.SignalTiming`), the greens of those streets at the
 junctions they end at, shortened to the budget.
 
-A boundary the command gives no flow (a budget of 0) for `GATE_HOLD_LIMIT_STEPS`
-steps in a row lets every vehicle held at its gates through, and its next red starts,
-as a signal's red ends within its cycle: a vehicle stopped at the end of a boundary
-street has to cross it, and a command that keeps that boundary shut (nc's EVs outside
-the origins have no flow anywhere; a vehicle's fastest way to its destination street
-may dip into a neighbour) would otherwise hold it for good.  A boundary with a budget,
-however small, is a queue that moves, and is held to it.  Such releases are counted
-(`counts["gate_hold_limit"]`).
+A gate stops only the vehicles sent over its boundary (`_Veh.sent_over`): the
+budget is the command's flow over that boundary, and only they are in it.  A vehicle
+whose street path to where it was sent (a boundary, a station, its destination street)
+dips into a neighbour crosses that neighbour's boundary as the streets let it; gating
+it there would hold it on a boundary the plan never sent it over, for as long as the
+plan keeps that boundary shut (for good, when the plan gives it no flow at all).  So
+the gates need no limit on how long they hold: a vehicle waits as long as the plan
+keeps the boundary it was sent over shut, as in the model.
 
 Mixed into `SumoPlant` (the rule: `bridge`); it works on the plant's book
-(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`, `_shut_since`,
-`_let_through`) and its signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
+(`vehicles`), its gates (`_budget`, `_gate_carry`, `_gated`, `_gate_of`) and its
+signal timing (`signals`, None with gates), set up in `SumoPlant.__init__`.
 """
 
 from __future__ import annotations
@@ -26,8 +26,6 @@ import numpy as np
 from mfd_model.command import PlantCommand, outflow_share_sum
 from mfd_model.laws import sending_flow
 from mfd_sim.sumo.fleet import EXITED, NETWORK, QUEUE_PARK_S
-
-GATE_HOLD_LIMIT_STEPS = 10  # the longest red of a boundary given no flow (the station hold limit alike)
 
 METERING = ("gates", "signals")
 
@@ -40,8 +38,6 @@ class PerimeterMetering:
         budget = self._budgets(cmd)
         if self.signals is None:
             self._budget = budget
-            shut = budget == 0.0
-            self._shut_since = np.where(shut, np.minimum(self._shut_since, self.state.step), np.inf)
             self._gate_streets = {b: e for b, e in self._boundary_of.items() if np.isfinite(budget[e])}
             self._open_gates()
         else:  # `_budget` stays unlimited: no vehicle is ever stopped by a gate
@@ -70,22 +66,11 @@ class PerimeterMetering:
 
     def _open_gates(self) -> None:
         """At a step's start: let through, front first, as many gated vehicles as each edge's new budget."""
-        k = self.state.step
-        # a vehicle the hold limit let through crosses over the budget: its street is not gated for it again
-        self._let_through = {vid: road for vid, road in self._let_through.items() if self._street_of.get(vid) == road}
         for e, queue in enumerate(self._gated):
-            shut_too_long = bool(queue) and k - self._shut_since[e] + 1 >= GATE_HOLD_LIMIT_STEPS
-            if shut_too_long:  # its budget is 0: all go, and the next red starts
-                self.counts["gate_hold_limit"] += len(queue)
-                self._shut_since[e] = k + 1
-                n = len(queue)
-            else:
-                n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
+            n = len(queue) if not np.isfinite(self._budget[e]) else int(min(len(queue), self._budget[e]))
             for _ in range(n):
                 vid = queue.popleft()
                 del self._gate_of[vid]
-                if shut_too_long:
-                    self._let_through[vid] = self._street_of.get(vid, "")
                 status = self.vehicles[vid].status
                 if status == EXITED:
                     continue
@@ -118,6 +103,11 @@ class PerimeterMetering:
             return
         self._gate_of[vid] = e
         self._gated[e].append(vid)
+
+    def _passed_gate(self, vid: str) -> None:
+        """`vid` is over its gate's boundary without the gate having let it through: off the gate's book."""
+        self._gated[self._gate_of.pop(vid)].remove(vid)
+        self.counts["gates_passed"] += 1
 
     def _gate_stop(self, vid: str) -> int | None:
         """The index of `vid`'s gate among its stops (the one stop with no stopping place), None if it has none."""

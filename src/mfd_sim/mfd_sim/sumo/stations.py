@@ -24,7 +24,7 @@ class ChargingStations:
             self._station_lost(v)
             self.counts["stops_skipped_by_teleport"] += 1
         elif v.target == "edge" and v.goal not in self._regions_ahead(vid):
-            v.target, v.decide, v.wait_edge = "", True, ""
+            v.target, v.decide, v.wait_edge, v.sent_over = "", True, "", -1
             self.counts["goals_skipped_by_teleport"] += 1
 
     def _regions_ahead(self, vid: str) -> set[int]:
