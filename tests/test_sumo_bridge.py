@@ -362,3 +362,25 @@ def test_a_teleport_past_the_region_a_vehicle_was_sent_to_makes_it_draw_again(tm
         assert v.target == "" and v.decide and plant.counts["goals_skipped_by_teleport"] == 1
         trace = run(plant, lambda st: Decision(cmd))
     assert trace.final_state.exited == len(scn.trips)
+
+
+def test_each_queued_ev_counts_its_own_wait_beside_free_chargers(tmp_path):
+    """A command that queues its origin's EVs and never releases them while chargers are free: every queued EV
+    waits each step beside them, so the longest EV's wait is the station's run (`mfd_model.metrics`), until the
+    default command connects them."""
+    from mfd_model.metrics import longest_wait_beside_free_chargers
+
+    scn = scenario(tmp_path, shares=(0.0, 0.5, 0.5))
+    net = scn.net
+    hold = default_command(net)
+    hold.connect[net.origins] = 0.0  # arrivals queue though a charger is free
+    hold.queue_release[net.origins] = 0.0
+    with SumoPlant(scn) as plant:
+        records = [plant.step(hold) for _ in range(6)]
+        queue = np.array([r.queue for r in records])
+        assert queue[-1].sum() > 0 and np.all(np.diff(queue.sum(axis=1)) >= 0)  # nobody left a queue
+        station = longest_wait_beside_free_chargers(queue, [r.charging for r in records], net.chargers)
+        assert plant.longest_ev_wait_steps == station >= 4
+        trace = run(plant, None)
+    assert plant.longest_ev_wait_steps == station  # the default command connects at once
+    assert trace.final_state.exited == len(scn.trips)

@@ -286,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def tables_text(rows: list[dict]) -> str:
-    """The headline table of the SUMO runs (with SUMO's teleports), then of the same strategies on the MFD plant."""
+    """The headline table of the SUMO runs (with SUMO's teleports and the longest wait of an EV beside free chargers
+    of its station), then of the same strategies on the MFD plant."""
     parts = []
     for mode, title in (("sumo", "SUMO"), ("mpc", "MFD plant")):
         sel = [r for r in rows if r.get("mode") == mode]
@@ -294,6 +295,8 @@ def tables_text(rows: list[dict]) -> str:
             table = markdown_table(sel)
             if mode == "sumo":
                 table = _with_column(table, "teleports", [str(int(r.get("teleports", 0))) for r in sel])
+                table = _with_column(table, "longest EV wait beside free chargers (steps)",
+                                     [str(r.get("max_ev_wait_beside_free_chargers_steps", "")) for r in sel])
             parts.append(f"### {title}\n\n{table}\n")
     return "\n".join(parts)
 

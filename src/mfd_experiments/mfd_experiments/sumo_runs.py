@@ -53,7 +53,8 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None, teleport_s: 
         decide = controller(coord, scn.scenario, w.observe) if coord is not None else None
         trace = run(plant, decide, limit, on_step=step_progress(report))
         vehicles = list(plant.vehicles.values())
-        counts = dict(plant.counts)
+        # the station's count of `max_wait_beside_free_chargers_steps` beside each EV's own
+        counts = {**plant.counts, "max_ev_wait_beside_free_chargers_steps": plant.longest_ev_wait_steps}
     wall = time.perf_counter() - t0
     per_vehicle = {
         "veh_request_s": np.array([v.trip.depart_s for v in vehicles]),
@@ -65,6 +66,7 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None, teleport_s: 
     }
     row, traj = row_and_trajectory(net, scn.scenario, spec, SUMO_MODE, trace, coord, wall, per_vehicle)
     row["teleports"] = int(counts.get("teleports", 0))
+    row["max_ev_wait_beside_free_chargers_steps"] = counts["max_ev_wait_beside_free_chargers_steps"]
     report("done")
     return RunOutput(spec, row, traj, extra={"counts": counts})
 

@@ -107,6 +107,8 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self._on_chargers: list[set] = [set() for _ in range(R)]
         self._queued: list[deque] = [deque() for _ in range(R)]
         self._release_budget = np.zeros(R)
+        self._ev_waits: dict[str, int] = {}  # queued EVs beside a free charger: steps in a row so far
+        self.longest_ev_wait_steps = 0
         self._leaving: set[str] = set()  # EVs whose charge is over, still in their parking place
         self._live: set[str] = set()  # pending, network, queue, charging
         self._paths: dict = {}
@@ -205,6 +207,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self.outflow.append(self._out)
         self.transfers.append(self._cross)
         self.state = self._measure(k + 1, tally)
+        self._count_ev_waits()
         rel_err = self._check()
         return StepRecord(
             step=k,

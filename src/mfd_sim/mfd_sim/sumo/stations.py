@@ -2,7 +2,12 @@
 
 Mixed into `SumoPlant` (the rule: `bridge`); it works on the plant's book
 (`vehicles`) and its stations (`_chargers_held`, `_queue_held`, `_on_chargers`,
-`_queued`, `_release_budget`, set up in `SumoPlant.__init__`).
+`_queued`, `_release_budget`, `_ev_waits`, set up in `SumoPlant.__init__`).
+
+The longest an EV waits beside free chargers is counted per EV
+(`longest_ev_wait_steps`): the station's count (`mfd_model.metrics`) sees a run of
+steps where, each step, another EV arrives after the step's release, one that was
+sent to the queue minutes before while the station was full.
 """
 
 from __future__ import annotations
@@ -69,6 +74,16 @@ class ChargingStations:
                 self.ts.vehicle.resume(vid)
                 v.status, v.target = NETWORK, "charge"
                 self._chargers_held[r] += 1
+
+    def _count_ev_waits(self) -> None:
+        """After a step: each queued EV's run of step ends in its queue beside a free charger of its station."""
+        waits = {}
+        for r, q in enumerate(self._queued):
+            if q and self._free_chargers(r) > 0:
+                for vid in q:
+                    waits[vid] = self._ev_waits.get(vid, 0) + 1
+        self._ev_waits = waits
+        self.longest_ev_wait_steps = max(self.longest_ev_wait_steps, max(waits.values(), default=0))
 
     def _free_chargers(self, r: int) -> int:
         return int(round(self.net.chargers[r])) - len(self._on_chargers[r]) - int(self._chargers_held[r])
