@@ -165,6 +165,9 @@ def test_seeds_pair_every_strategy_with_no_control_and_count_teleports(tmp_path,
     assert (paired["strategy"], paired["reference"], paired["pairs"]) == ("proposed", "none", "2")
     table = (out / "metrics.md").read_text()
     assert "| teleports |" in table and "over the seeds" in table
+    # each row names its seed (5 and 6), not only its place in the table
+    assert "| scenario | seed | strategy |" in table
+    assert all(f"| short | {seed} | {st} |" in table for seed in (5, 6) for st in ("proposed", "none"))
     assert json.loads((out / "run_info.json").read_text())["options"]["time_to_teleport"] == -1
     with pytest.raises(SystemExit):
         main(["--network", str(network_file), "--time-to-teleport", "0", "--out", str(tmp_path)])

@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         mfd = run_all(net, mfd_specs, jobs=jobs, progress=progress, on_done=save, execute=mfd_runs)
     rows = [o.row for o in outputs + mfd]
     write_metrics(out, rows)
-    tables = tables_text(rows)
+    tables = tables_text(rows, seeds if args.seeds > 1 else None)
     if args.seeds > 1:
         tables += "\n" + seeds_text(out, rows, args.strategies)
     (out / "metrics.md").write_text(tables)
@@ -285,14 +285,17 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if failed else 0
 
 
-def tables_text(rows: list[dict]) -> str:
+def tables_text(rows: list[dict], seeds: list[int] | None = None) -> str:
     """The headline table of the SUMO runs (with SUMO's teleports and the longest wait of an EV beside free chargers
-    of its station), then of the same strategies on the MFD plant."""
+    of its station), then of the same strategies on the MFD plant; with `seeds` (the seed of each replication) a
+    column says which seed each row ran on, since a sweep's rows are otherwise told apart by their order only."""
     parts = []
     for mode, title in (("sumo", "SUMO"), ("mpc", "MFD plant")):
         sel = [r for r in rows if r.get("mode") == mode]
         if sel:
             table = markdown_table(sel)
+            if seeds is not None:
+                table = _with_column(table, "seed", [str(seeds[int(r.get("replication") or 0)]) for r in sel], at=1)
             if mode == "sumo":
                 table = _with_column(table, "teleports", [str(int(r.get("teleports", 0))) for r in sel])
                 table = _with_column(table, "longest EV wait beside free chargers (steps)",
@@ -301,9 +304,16 @@ def tables_text(rows: list[dict]) -> str:
     return "\n".join(parts)
 
 
-def _with_column(table: str, name: str, values: list[str]) -> str:
+def _with_column(table: str, name: str, values: list[str], at: int | None = None) -> str:
+    """`table` with a column `name` of `values`, after its first `at` columns (None: last)."""
+    def cells(line):
+        return line.strip().strip("|").split("|")
+
     head, rule, *body = table.splitlines()
-    return "\n".join([f"{head} {name} |", f"{rule}---|", *(f"{line} {v} |" for line, v in zip(body, values))])
+    lines = [(cells(head), f" {name} "), (cells(rule), "---"),
+             *((cells(line), f" {v} ") for line, v in zip(body, values))]
+    where = len(lines[0][0]) if at is None else at
+    return "\n".join("|" + "|".join(c[:where] + [new] + c[where:]) + "|" for c, new in lines)
 
 
 def seeds_text(out: Path, rows: list[dict], strategies: list[str]) -> str:
