@@ -9,7 +9,7 @@ import yaml
 
 pytest.importorskip("libsumo")
 
-from mfd_experiments.outputs import COLUMNS  # noqa: E402
+from mfd_experiments.outputs import COLUMNS, PLANT_COLUMNS, load_trajectory, row_from_trajectory  # noqa: E402
 from mfd_experiments.sumo_cli import build_parser, config_text, main  # noqa: E402
 from mfd_experiments.sumo_figures import peak_step  # noqa: E402
 from sumo_cases import small_net_dict  # noqa: E402
@@ -35,8 +35,16 @@ def test_mfd_sumo_writes_the_experiment_table_figures_and_a_gui_configuration(tm
     assert len(done) == 4 and all(line.startswith(("short/proposed", "short/none")) for line in done), done
     with open(out / "metrics.csv", newline="") as f:
         rows = list(csv.reader(f))
-    assert rows[0] == COLUMNS
+    # what SUMO counted has its columns, before "error"; the MFD plant counts none of it
+    assert rows[0] == COLUMNS[:-1] + PLANT_COLUMNS + ["error"]
     table = [dict(zip(rows[0], r)) for r in rows[1:]]
+    counts = json.loads((out / "run_info.json").read_text())["sumo_counts"]
+    for r in table:
+        for c in PLANT_COLUMNS:
+            assert r[c] == (str(counts[f"short__{r['strategy']}"][c]) if r["mode"] == "sumo" else ""), (r["mode"], c)
+    # and a table rebuilt from the saved trajectory says the same
+    again = row_from_trajectory(load_trajectory(out / "runs" / "sumo__short__proposed.npz"))
+    assert [str(again[c]) for c in PLANT_COLUMNS] == [table[0][c] for c in PLANT_COLUMNS]
     assert [(r["mode"], r["strategy"]) for r in table] == [
         ("sumo", "proposed"), ("sumo", "none"), ("mpc", "proposed"), ("mpc", "none")]
     for r in table:

@@ -78,11 +78,15 @@ TIMING_COLUMNS = [
     "wall_time_s",
 ]
 COLUMNS = KEY_COLUMNS + MODEL_COLUMNS + TIMING_COLUMNS + ["error"]
+# what only a microscopic plant can count, from its run's counts (`sumo_counts` of a trajectory):
+# vehicles SUMO teleported out of jams, and the longest wait of one EV beside free chargers of its own
+# station (the station's count above can join different EVs' waits); empty in the MFD plant's rows
+PLANT_COLUMNS = ["teleports", "max_ev_wait_beside_free_chargers_steps"]
 
 # an integer column a trajectory saved before it existed cannot give (0 would claim "never")
 NOT_RECORDED = -1
 _INT_COLUMNS = {"replication", "horizon", "control_period", "steps", "solves", "solver_failures",
-                "solves_over_deadline", "max_wait_beside_free_chargers_steps"}
+                "solves_over_deadline", "max_wait_beside_free_chargers_steps", *PLANT_COLUMNS}
 _BOOL_COLUMNS = {"all_exited"}
 _STR_COLUMNS = {"scenario", "strategy", "mode", "solver", "error"}
 
@@ -246,8 +250,21 @@ def row_from_trajectory(traj: dict) -> dict:
     row.update(metrics_from_trajectory(traj))
     row["build_time_s"] = float(traj.get("build_time_s", float("nan")))
     row["wall_time_s"] = float(traj.get("wall_time_s", float("nan")))
+    row.update(plant_columns(dict(c.split("=", 1) for c in traj.get("sumo_counts", ()))))
     row["error"] = ""
     return row
+
+
+def plant_columns(counts: dict) -> dict:
+    """The `PLANT_COLUMNS` a plant's run counts give (none for a plant that counts none of them)."""
+    return {c: int(counts[c]) for c in PLANT_COLUMNS if c in counts}
+
+
+def table_columns(rows: list[dict]) -> list[str]:
+    """`COLUMNS`, with the `PLANT_COLUMNS` before "error" where a row has them: a table of MFD-plant runs
+    keeps its columns, and one with SUMO runs says what SUMO counted."""
+    extra = [c for c in PLANT_COLUMNS if any(c in r for r in rows)]
+    return COLUMNS[:-1] + extra + COLUMNS[-1:]
 
 
 # -- the table ----------------------------------------------------------------------
@@ -275,13 +292,14 @@ def _json_value(v):
 
 def write_metrics(out: Path, rows: list[dict]) -> None:
     out = Path(out)
+    columns = table_columns(rows)
     with open(out / "metrics.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(COLUMNS)
+        w.writerow(columns)
         for r in rows:
-            w.writerow([_cell(r.get(c)) for c in COLUMNS])
+            w.writerow([_cell(r.get(c)) for c in columns])
     (out / "metrics.json").write_text(
-        json.dumps([{c: _json_value(r.get(c)) for c in COLUMNS} for r in rows], indent=2) + "\n"
+        json.dumps([{c: _json_value(r.get(c)) for c in columns} for r in rows], indent=2) + "\n"
     )
     (out / "metrics.md").write_text(markdown_table(rows) + "\n")
 

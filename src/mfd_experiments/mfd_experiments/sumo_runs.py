@@ -14,7 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfd_coordinator.coordinator import controller, tracking_errors
-from mfd_experiments.outputs import FAILED_SOURCES, guide_time_columns, solve_time_columns, tracking_columns
+from mfd_experiments.outputs import (
+    FAILED_SOURCES,
+    guide_time_columns,
+    plant_columns,
+    solve_time_columns,
+    tracking_columns,
+)
 from mfd_experiments.run import (
     RunOutput,
     RunSpec,
@@ -65,8 +71,7 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None, teleport_s: 
         "sumo_counts": np.array([f"{k}={v}" for k, v in counts.items()]),
     }
     row, traj = row_and_trajectory(net, scn.scenario, spec, SUMO_MODE, trace, coord, wall, per_vehicle)
-    row["teleports"] = int(counts.get("teleports", 0))
-    row["max_ev_wait_beside_free_chargers_steps"] = counts["max_ev_wait_beside_free_chargers_steps"]
+    row.update(plant_columns(counts))
     report("done")
     return RunOutput(spec, row, traj, extra={"counts": counts})
 
