@@ -2,6 +2,9 @@
 
 import csv
 import json
+import re
+import shlex
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +13,7 @@ import yaml
 pytest.importorskip("libsumo")
 
 from mfd_experiments.outputs import COLUMNS, PLANT_COLUMNS, load_trajectory, row_from_trajectory  # noqa: E402
-from mfd_experiments.sumo_cli import build_parser, config_text, main  # noqa: E402
+from mfd_experiments.sumo_cli import build_parser, checked_options, config_text, main  # noqa: E402
 from mfd_experiments.sumo_figures import peak_step  # noqa: E402
 from sumo_cases import small_net_dict  # noqa: E402
 
@@ -186,3 +189,18 @@ def test_the_peak_is_when_the_uncontrolled_run_has_the_most_vehicles_driving():
     assert peak_step(runs) == ("none", 2)
     del runs["none"]
     assert peak_step(runs) == ("proposed", 1)
+
+
+def test_make_sumo_s_commands_name_files_scenarios_and_strategies_that_exist(tmp_path):
+    """`make sumo` runs for hours: a renamed file, scenario or option must fail here, not after the calibration."""
+    root = Path(__file__).resolve().parents[1]
+    recipe = re.search(r"^sumo:.*?\n((?:\t.*\n)+)", (root / "Makefile").read_text().replace("\\\n", " "), re.M)
+    lines = [line.strip() for line in recipe.group(1).splitlines() if "mfd-sumo" in line]
+    assert len(lines) == 2, lines  # the default case with its calibration, and the skewed jam
+    for line in lines:
+        line = line.replace("$(COORD)", "").replace("$(JOBS)", "2").replace("$(OUT)", str(tmp_path))
+        argv = shlex.split(line)[1:]
+        args = build_parser().parse_args(argv)
+        args.network = str(root / args.network)  # a file of the repository, wherever the tests run from
+        checked_options(args)  # raises on an unknown file, scenario or strategy
+        assert set(args.strategies) == {"proposed", "wdm", "nc", "sp", "none"} and args.seeds >= 5, line

@@ -165,23 +165,32 @@ def config_text(text: str, max_run_min: float | None) -> str:
     return "".join(lines)
 
 
+def checked_options(args: argparse.Namespace):
+    """The network file, its network, each strategy's coordinator settings and the street layout of `args`,
+    before anything runs; ConfigError or UsageError names what is wrong."""
+    from mfd_sim.sumo.scenario import GridLayout, grid_shape
+
+    source = Path(args.network) if args.network else packaged_config()
+    net = with_run_length(load_network(source), args.max_run_min)
+    grid_shape(net)
+    bad = [s for s in args.strategies if s not in SUMO_STRATEGIES]
+    if bad:
+        raise UsageError(f"--strategies: unknown {', '.join(bad)} (one of {', '.join(SUMO_STRATEGIES)})")
+    unknown = [s for s in args.scenarios if s not in net.scenarios]
+    if unknown:
+        raise UsageError(f"--scenarios: unknown {', '.join(unknown)} (the file has {', '.join(net.scenarios)})")
+    configs = {st: strategy_config(net, st, True, given_settings(args), args.steps) for st in args.strategies}
+    layout = GridLayout(block=args.block, spacing_m=args.spacing, lanes=args.lanes, speed_mps=args.speed)
+    return source, net, configs, layout
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from mfd_sim.sumo.calibration import calibrate, calibrated_network_dict, calibration_figure, write_network_yaml
-    from mfd_sim.sumo.scenario import GridLayout, build_scenario, grid_shape, write_gui_config
+    from mfd_sim.sumo.scenario import build_scenario, write_gui_config
 
     try:
-        source = Path(args.network) if args.network else packaged_config()
-        net = with_run_length(load_network(source), args.max_run_min)
-        grid_shape(net)
-        bad = [s for s in args.strategies if s not in SUMO_STRATEGIES]
-        if bad:
-            raise UsageError(f"--strategies: unknown {', '.join(bad)} (one of {', '.join(SUMO_STRATEGIES)})")
-        unknown = [s for s in args.scenarios if s not in net.scenarios]
-        if unknown:
-            raise UsageError(f"--scenarios: unknown {', '.join(unknown)} (the file has {', '.join(net.scenarios)})")
-        configs = {st: strategy_config(net, st, True, given_settings(args), args.steps) for st in args.strategies}
-        layout = GridLayout(block=args.block, spacing_m=args.spacing, lanes=args.lanes, speed_mps=args.speed)
+        source, net, configs, layout = checked_options(args)
     except (ConfigError, UsageError) as err:
         print(f"mfd-sumo: {err}", file=sys.stderr)
         return 2
