@@ -144,3 +144,22 @@ def test_warm_and_cold_routes_agree_over_consecutive_states(case, edge_weight):
     cold = LPSolver(cpb, SolverSettings(route="highs-ipm"))
     objs = [(warm.solve(v).objective, cold.solve(v).objective) for v in values]
     assert all(np.isfinite(a) and a == pytest.approx(b, rel=1e-6) for a, b in objs)
+
+
+def test_a_warm_start_that_stops_without_an_optimum_is_finished_by_the_interior_point(case):
+    """Not only a stall: a simplex that comes back without an optimum (HiGHS said "unknown" on jammed SUMO
+    states) gives way to the interior point in the time left, not to the previous plan."""
+    cpb, values = case
+    reference = LPSolver(cpb, SolverSettings(route="highs-ipm"))
+    lp = LPSolver(cpb, SolverSettings(route="highs"))
+    assert lp.solve(values[0]).ok
+    # the kept instance's dual simplex stops at an objective bound below the optimum: a genuine
+    # HiGHS stop that is neither an optimum, nor the iteration budget, nor the time limit
+    optimum = reference.solve(values[1]).objective
+    lp._highs.setOptionValue("objective_bound", optimum - 1e6)
+    res = lp.solve(values[1])
+    assert res.ok and res.method == "interior point after warm failure", (res.method, res.status)
+    assert res.objective == pytest.approx(optimum, rel=1e-6)
+    # the interior point's basis seeds the next warm start, on a fresh instance without the bound
+    nxt = lp.solve(values[2])
+    assert nxt.ok and nxt.method == "warm simplex"

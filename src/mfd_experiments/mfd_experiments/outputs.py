@@ -113,7 +113,7 @@ TRAJECTORY_KEYS = (
     "guide_time_s",  # solver + setup time of the guide's solve before it (0 where none)
     "source",  # str: solve / plan / fallback-plan / default
     "solver_status",  # str
-    "solve_method",  # str: warm simplex / cold simplex / interior point / interior point after warm (cold) stall
+    "solve_method",  # str: warm simplex / cold simplex / interior point / ... after warm (cold) stall (failure)
 )
 
 

@@ -46,6 +46,7 @@ from mfd_coordinator.lp.problem import CoordinatorProblem, LPParameters
 
 IPM = "ipx"  # HiGHS's interior point, named explicitly
 ITERATION_LIMIT = "warm start iteration limit"
+TIME_LIMIT = "time limit reached"
 MAX_ITERATIONS = 2**31 - 1  # HiGHS's default: no limit
 CROSSOVER = ("choose", "on", "off")
 EDGE_WEIGHTS = {"choose": -1, "dantzig": 0, "devex": 1, "steepest-edge": 2}  # HiGHS's option values
@@ -187,8 +188,9 @@ class SolveResult:
     # (`LPSolver.bound_dual`)
     col_duals: np.ndarray | None = None
     # how the solution was found: "warm simplex", "cold simplex", "interior point",
-    # "interior point after warm stall" / "... after cold stall" (route highs),
-    # or the route's solver
+    # "interior point after warm stall" / "... after cold stall" (route highs: the
+    # simplex ran out of its budget), "... after warm failure" / "... after cold
+    # failure" (it stopped without an optimum), or the route's solver
     method: str = ""
 
     @classmethod
@@ -323,16 +325,20 @@ class LPSolver:
                 return self._solve_highs(data, t0, warm=False, limit=limit)
             res = self._solve_highs(data, t0, warm=True, limit=limit)
             left = limit - res.solve_time_s
-            if res.ok or left <= 0 or res.status != ITERATION_LIMIT:
+            if res.ok or left <= 0 or res.status == TIME_LIMIT:
                 return res
-            # with crossover, the interior point's solution comes with an optimal
-            # basis, which then seeds the next warm start
+            # a simplex out of its budget, or one that stopped without an optimum
+            # ("unknown" came back in 0.04-0.08 s on jammed SUMO states): the interior
+            # point from scratch, in the time left, rather than the previous plan; with
+            # crossover its solution comes with an optimal basis, which then seeds the
+            # next warm start
             cold = self._solve_highs(data, t0, warm=False, limit=left, seed_warm=True)
             cold.solve_time_s += res.solve_time_s
             cold.setup_time_s = res.setup_time_s  # t0 is before the warm attempt, which is solve time
             cold.iterations += res.iterations
             cold.status = cold.status if cold.ok else f"{res.status}, then interior point: {cold.status}"
-            cold.method = f"interior point after {res.method.split()[0]} stall"  # warm or cold simplex
+            why = "stall" if res.status == ITERATION_LIMIT else "failure"
+            cold.method = f"interior point after {res.method.split()[0]} {why}"  # warm or cold simplex
             return cold
         except SOLVER_ERRORS as err:
             return SolveResult.from_error(err, time.perf_counter() - t0)
@@ -412,6 +418,8 @@ class LPSolver:
             self._highs = None
         if status == highspy.HighsModelStatus.kIterationLimit:
             status_text = ITERATION_LIMIT
+        elif status == highspy.HighsModelStatus.kTimeLimit:
+            status_text = TIME_LIMIT
         else:
             status_text = "optimal" if ok else h.modelStatusToString(status).lower()
         res = SolveResult(
