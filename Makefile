@@ -39,7 +39,8 @@ suite: setup
 # the SUMO study (docs/sumo.md): the MFD fitted from SUMO past capacity (1 and 3 x heavy spread over every region,
 # 4 x heavy with the origins 16 times as loaded, each cut at 90 steps, in parallel), then the default case and the
 # congested case rush with every strategy and no control, 5 seeds paired; then the skewed jam (2 x heavy, 60 % to
-# region 14) on its fit with B_max = q_c where no capacity was reached, every strategy and no control, run to the end
+# region 14) on its fit with B_max = q_c where no capacity was reached, every strategy and no control, run to the end;
+# stopped part way, `make sumo` again runs only the runs not saved yet
 sumo: setup
 	@echo "make sumo: about 6.5 hours on 2 cores (the calibration's 3 runs, 4 x heavy the longest at about half an hour; then 50 SUMO runs of 3-12 min each and 25 of the skewed jam of 10-22 min each, two at a time, measured on a 2-core EPYC)"
 	$(BIN)/mfd-sumo --network config/manhattan16-sumo.yaml --calibrate 1,3,4:16 --calibration-steps 90 \

@@ -12,7 +12,13 @@ import yaml
 
 pytest.importorskip("libsumo")
 
-from mfd_experiments.outputs import COLUMNS, PLANT_COLUMNS, load_trajectory, row_from_trajectory  # noqa: E402
+from mfd_experiments.outputs import (  # noqa: E402
+    COLUMNS,
+    PLANT_COLUMNS,
+    TIMING_COLUMNS,
+    load_trajectory,
+    row_from_trajectory,
+)
 from mfd_experiments.sumo_cli import build_parser, checked_options, config_text, main  # noqa: E402
 from mfd_experiments.sumo_figures import peak_step  # noqa: E402
 from sumo_cases import small_net_dict  # noqa: E402
@@ -204,3 +210,28 @@ def test_make_sumo_s_commands_name_files_scenarios_and_strategies_that_exist(tmp
         args.network = str(root / args.network)  # a file of the repository, wherever the tests run from
         checked_options(args)  # raises on an unknown file, scenario or strategy
         assert set(args.strategies) == {"proposed", "wdm", "nc", "sp", "none"} and args.seeds >= 5, line
+
+
+def test_a_sweep_run_again_resumes_from_the_runs_it_saved_with_the_same_options(tmp_path, network_file, capsys):
+    """make sumo runs for hours: run again after a stop, it runs only what it had not saved, with the same table."""
+    out = tmp_path / "out"
+    argv = ["--network", str(network_file), "--scenarios", "short", "--strategies", "proposed,none",
+            "--steps", "4", "--block", "2", "--spacing", "150", "--horizon", "5", "--jobs", "1",
+            "--no-figures", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    first = (out / "metrics.csv").read_text()
+    (out / "runs" / "sumo__short__none.npz").unlink()  # as if the sweep had stopped before this run ended
+    capsys.readouterr()
+    assert main(argv) == 0
+    shown = capsys.readouterr().err
+    assert "1 SUMO run(s), 1 at a time (1 of 2 already in" in shown, shown
+    assert "0 run(s) on the MFD plant, 1 at a time (2 of 2 already in" in shown, shown
+    again = list(csv.DictReader((out / "metrics.csv").read_text().splitlines()))
+    # the saved rows as they were, and the run made again the same but for its wall clock
+    for a, b in zip(list(csv.DictReader(first.splitlines())), again):
+        assert {k: v for k, v in a.items() if k not in TIMING_COLUMNS} == {
+            k: v for k, v in b.items() if k not in TIMING_COLUMNS}
+    assert again[0]["teleports"] != ""  # the resumed SUMO row keeps what SUMO counted
+    # another SUMO option is another run: nothing resumes
+    assert main([*argv, "--time-to-teleport", "900"]) == 0
+    assert "2 SUMO run(s), 1 at a time\n" in capsys.readouterr().err

@@ -244,14 +244,16 @@ def _uncertainty(args, scenario) -> Uncertainty:
         raise UsageError(f"scenarios.{scenario.name}.uncertainty.{name}: {reason} (with {flags})") from None
 
 
-def saved_outputs(out: Path, specs: list[RunSpec], fingerprint: str) -> dict[str, RunOutput]:
+def saved_outputs(out: Path, specs: list[RunSpec], fingerprint: str, path_of=None) -> dict[str, RunOutput]:
     """The runs of `specs` already saved in `out` with the same spec, network file and code (a sweep resumes).
 
-    `fingerprint`: of the network file's text and the code (`run_fingerprint`).
+    `fingerprint`: of the network file's text and the code (`run_fingerprint`); `path_of(spec)`: where
+    a spec's trajectory is saved (default `trajectory_path`).
     """
+    path_of = path_of or (lambda spec: trajectory_path(out, spec.scenario, spec.strategy, spec.replication))
     found = {}
     for spec in specs:
-        path = trajectory_path(out, spec.scenario, spec.strategy, spec.replication)
+        path = path_of(spec)
         if not path.is_file():
             continue
         try:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from datetime import datetime, timezone
@@ -29,16 +30,25 @@ import yaml
 
 from mfd_coordinator.config import add_arguments, given_settings
 from mfd_coordinator.lp.settings import STRATEGIES
-from mfd_experiments.cli import UsageError, name_list, positive_float, positive_int, strategy_config
+from mfd_experiments.cli import (
+    UsageError,
+    name_list,
+    positive_float,
+    positive_int,
+    saved_outputs,
+    strategy_config,
+)
 from mfd_experiments.executors import process_map, run_all
 from mfd_experiments.outputs import (
     CONFIG_COPY,
+    code_fingerprint,
     command_line,
     git_revision,
     machine_info,
     markdown_table,
     package_versions,
     save_trajectory,
+    sha256_text,
     usable_cpus,
     write_json,
     write_metrics,
@@ -51,6 +61,8 @@ from mfd_model.uncertainty import Uncertainty
 from mfd_sim.sumo.metering import METERING
 
 SUMO_STRATEGIES = (*STRATEGIES, NO_CONTROL)
+# the options that shape a SUMO run besides its spec and network file (a saved run resumes only with the same)
+SUMO_RUN_OPTIONS = ("time_to_teleport", "metering", "block", "spacing", "lanes", "speed")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -251,19 +263,31 @@ def main(argv: list[str] | None = None) -> int:
              for sc in args.scenarios for k, seed in enumerate(seeds) for st in args.strategies]
     jobs = args.jobs or min(usable_cpus(), len(specs))
     progress = not args.no_progress
-    print(f"mfd-sumo: {len(specs)} SUMO run(s), {jobs} at a time", file=sys.stderr)
+    # a run saved with the same spec, network file (as run), SUMO options and code is not run again
+    fingerprint = sha256_text(config_text(source.read_text(), args.max_run_min) + code_fingerprint()
+                              + json.dumps({k: getattr(args, k) for k in SUMO_RUN_OPTIONS}, sort_keys=True))[:16]
+
+    def path_of(spec):
+        return out / "runs" / f"{spec.mode}__{spec.key}.npz"
 
     def save(o):  # as each run ends: a sweep stopped part way keeps what it ran
         if o.trajectory is not None:
-            save_trajectory(out / "runs" / f"{o.row['mode']}__{o.spec.key}.npz", o.trajectory)
+            save_trajectory(path_of(o.spec), {**o.trajectory, "fingerprint": fingerprint})
 
-    outputs = run_all(net, specs, jobs=jobs, progress=progress, on_done=save,
-                      execute=SumoRuns(scenarios, args.time_to_teleport, args.metering))
+    def run_or_resume(what, specs, execute):
+        saved = saved_outputs(out, specs, fingerprint, path_of)
+        todo = [s for s in specs if s.key not in saved]
+        print(f"mfd-sumo: {len(todo)} {what}, {jobs} at a time"
+              + (f" ({len(saved)} of {len(specs)} already in {out}, not run again)" if saved else ""), file=sys.stderr)
+        ran = run_all(net, todo, jobs=jobs, progress=progress, on_done=save, execute=execute) if todo else []
+        by_key = {**saved, **{o.spec.key: o for o in ran}}
+        return [by_key[s.key] for s in specs]
+
+    outputs = run_or_resume("SUMO run(s)", specs, SumoRuns(scenarios, args.time_to_teleport, args.metering))
     mfd = []
     if not args.no_mfd:
-        print(f"mfd-sumo: the same {len(specs)} run(s) on the MFD plant", file=sys.stderr)
         mfd_specs = [dataclasses.replace(s, mode="mpc") for s in specs]
-        mfd = run_all(net, mfd_specs, jobs=jobs, progress=progress, on_done=save, execute=mfd_runs)
+        mfd = run_or_resume("run(s) on the MFD plant", mfd_specs, mfd_runs)
     rows = [o.row for o in outputs + mfd]
     write_metrics(out, rows)
     tables = tables_text(rows, seeds if args.seeds > 1 else None)

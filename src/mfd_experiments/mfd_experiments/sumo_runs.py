@@ -8,6 +8,7 @@ default command, with no coordinator (no control).
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 
@@ -70,8 +71,8 @@ def execute_sumo_run(scn: SumoScenario, spec: RunSpec, report=None, teleport_s: 
         "veh_charge_s": np.array([max(v.charge_end_s - v.charge_start_s, 0.0) for v in vehicles]),
         "sumo_counts": np.array([f"{k}={v}" for k, v in counts.items()]),
     }
-    row, traj = row_and_trajectory(net, scn.scenario, spec, SUMO_MODE, trace, coord, wall, per_vehicle)
-    row.update(plant_columns(counts))
+    row, traj = row_and_trajectory(net, scn.scenario, spec, SUMO_MODE, trace, coord, wall, per_vehicle,
+                                   plant_columns(counts))
     report("done")
     return RunOutput(spec, row, traj, extra={"counts": counts})
 
@@ -113,8 +114,10 @@ def mfd_runs(net, spec: RunSpec, report=None) -> RunOutput:
     return run_safely(execute_mfd_run, net, spec, report)
 
 
-def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wall: float, extra: dict):
-    """A table row with `outputs.COLUMNS` and the trajectory arrays of one run."""
+def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wall: float, extra: dict,
+                       counted: dict | None = None):
+    """A table row with `outputs.COLUMNS` (and `counted`: what the plant counted, `outputs.PLANT_COLUMNS`)
+    and the trajectory arrays of one run, which keep the row and the spec, so a sweep resumes."""
     records, state = trace.records, trace.final_state
     statuses = trace.reports if coord is not None else []
     steps = len(records)
@@ -138,6 +141,7 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
         **guide_time_columns(cols["guide_time_s"]),
         "build_time_s": float(coord.build_time_s) if coord is not None else 0.0,
         "wall_time_s": wall,
+        **(counted or {}),
         "error": "",
     }
     traj = {
@@ -158,5 +162,8 @@ def row_and_trajectory(net, scenario, spec: RunSpec, mode: str, trace, coord, wa
         "region_ids": np.array([str(r) for r in net.region_ids]),
         "build_time_s": row["build_time_s"],
         "wall_time_s": wall,
+        "replication": spec.replication or 0,
+        "spec": spec.as_json(),
+        "row": json.dumps(row),
     }
     return row, traj
