@@ -70,6 +70,10 @@ def test_every_vehicle_counted_once_and_where_sumo_has_it(tmp_path):
             assert np.array_equal(charging + heading, st.release.sum(axis=(1, 2, 3)))
             seen_heading.append(heading.sum())
             assert np.array_equal(queued, st.queue.sum(axis=(1, 2)))
+            # what left each region during the step (the coordinator learns capacities from it): at least
+            # the vehicles that crossed a boundary or arrived, the rest entered a station
+            assert np.array_equal(st.outflow, plant.outflow[-1])
+            assert st.outflow.sum() >= plant.transfers[-1].sum() + rec.exited
             checked.append(rec.step)
 
         trace = run(plant, None, on_step=check)

@@ -23,6 +23,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from mfd_coordinator.capacity import checked_gain
 from mfd_coordinator.coordinator import OPEN_LOOP_SOLVER, STATION_HOLD_LIMIT, Coordinator, checked_hold_limit
 from mfd_coordinator.lp.plan import EXECUTIONS
 from mfd_coordinator.lp.settings import CLEARANCE, STRATEGIES, ProblemSettings
@@ -30,7 +31,7 @@ from mfd_coordinator.lp.solvers import CROSSOVER, EDGE_WEIGHTS, ROUTES, SolverSe
 from mfd_model.network import Network
 
 SECTIONS = {"problem": ProblemSettings, "solver": SolverSettings}
-TOP_LEVEL = ("control_period", "execution", "station_hold_limit")  # CoordinatorConfig's own settings
+TOP_LEVEL = ("control_period", "execution", "station_hold_limit", "capacity_gain")  # CoordinatorConfig's own
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,8 @@ class CoordinatorConfig:
     execution: str = "predicted"
     # the most consecutive steps a station keeps EVs beside free chargers (`Coordinator`); None: no limit
     station_hold_limit: int | None = STATION_HOLD_LIMIT
+    # the rate at which each region's congested capacity follows the measured outflows (`capacity`); 0: off
+    capacity_gain: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.problem, ProblemSettings):
@@ -60,6 +63,7 @@ class CoordinatorConfig:
         if self.execution not in EXECUTIONS:
             raise ValueError(f"execution: {self.execution!r} (one of {', '.join(EXECUTIONS)})")
         checked_hold_limit(self.station_hold_limit)
+        checked_gain(self.capacity_gain)
 
     @property
     def strategy(self) -> str:
@@ -100,7 +104,7 @@ class CoordinatorConfig:
     def coordinator(self, net: Network, **kw) -> Coordinator:
         """A new coordinator of `net` with this configuration (`kw`: `Coordinator`'s other arguments)."""
         return Coordinator(net, self.problem, self.solver, self.control_period, self.execution,
-                           station_hold_limit=self.station_hold_limit, **kw)
+                           station_hold_limit=self.station_hold_limit, capacity_gain=self.capacity_gain, **kw)
 
     # -- JSON ----------------------------------------------------------------------------------
 
@@ -110,7 +114,7 @@ class CoordinatorConfig:
 
         return {"problem": plain(self.problem), "solver": plain(self.solver),
                 "control_period": self.control_period, "execution": self.execution,
-                "station_hold_limit": self.station_hold_limit}
+                "station_hold_limit": self.station_hold_limit, "capacity_gain": self.capacity_gain}
 
     def to_json(self) -> str:
         return json.dumps(self.as_dict(), sort_keys=True)
@@ -243,6 +247,8 @@ SETTINGS = (
     Setting("station_hold_limit", "", "station_hold_limit", "the most consecutive steps a station keeps "
             "EVs queued beside free chargers before it connects them (-1: no limit, the LP decides)",
             minimum=-1, none=-1),
+    Setting("capacity_gain", "", "capacity_gain", "the rate at which each region's congested capacity follows "
+            "the measured outflows, in [0, 1] (0: off, the network file's MFDs; docs/model.md §8.10)", minimum=0),
     Setting("guide_period", "problem", "guide_period", "re-solve the long-horizon guide every this many steps, "
             "in stages of this many steps, and price the horizon's end by its marginal values (0: no guide; "
             "docs/model.md §8.4)", minimum=0),

@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from mfd_coordinator.capacity import capacity_drop_update, checked_gain
 from mfd_coordinator.lp.guide import LongHorizonGuide
 from mfd_coordinator.lp.inputs import lp_parameters
 from mfd_coordinator.lp.plan import EXECUTIONS, Plan, PlannedCommands
@@ -65,6 +66,9 @@ class StepStatus:
     # the long-horizon guide re-solved before this step's solve: its solver's time, s (0: not this step)
     guide_time_s: float = 0.0
     guide_status: str = ""
+    # (R,) vehicles per step the LP's congested branches were lowered by for this step's solve
+    # (`capacity`); None: capacity adaptation off
+    capacity_drop: np.ndarray | None = None
 
 
 class Coordinator:
@@ -80,7 +84,9 @@ class Coordinator:
     a failing one).  `station_hold_limit`: the most consecutive steps a
     station keeps EVs queued beside free chargers of its own before the
     command connects as many as they take (None: no limit; docs/model.md
-    §8.5).  `step(state, forecast)` is what a control loop calls every step.
+    §8.5).  `capacity_gain`: the rate at which each region's congested capacity
+    follows the measured outflows (`capacity`; 0: off, the network file's MFDs).
+    `step(state, forecast)` is what a control loop calls every step.
     """
 
     def __init__(
@@ -92,6 +98,7 @@ class Coordinator:
         execution: str = "predicted",
         make_solver: Callable[[CoordinatorProblem, SolverSettings | None], LPSolver] = LPSolver,
         station_hold_limit: int | None = STATION_HOLD_LIMIT,
+        capacity_gain: float = 0.0,
     ):
         self.net = net
         self.settings = problem or ProblemSettings()
@@ -123,6 +130,10 @@ class Coordinator:
         # consecutive measured states in which each station held EVs beside a free charger
         self._idle_run = np.zeros(net.n_regions, dtype=int)
         self._connect_now = np.zeros(net.n_regions, dtype=bool)
+        self.capacity_gain = checked_gain(capacity_gain)
+        self.capacity_drop = np.zeros(net.n_regions)
+        # the state a command was applied at and the command, for the next measured outflow
+        self._applied: tuple[int, np.ndarray, object] | None = None
 
     @property
     def horizon(self) -> int:
@@ -147,10 +158,13 @@ class Coordinator:
     def solve(self, state: PlantState, forecast: np.ndarray) -> tuple[Plan | None, StepStatus]:
         """Solve from `state`; returns the new plan (None on failure) and the status."""
         values = lp_parameters(self.net, self.cpb.layout, state, forecast, self.horizon)
+        if self.capacity_gain > 0:
+            values.capacity_drop = self.capacity_drop.copy()
         guided = self._guide(state, forecast, values) if self.guide is not None else (0.0, "")
         res = self.lp.solve(values, self._time_limit(state.step))
         st = StepStatus(state.step, "solve", res.status, res.solve_time_s, res.setup_time_s, res.iterations,
-                        res.objective, res.method, guide_time_s=guided[0], guide_status=guided[1])
+                        res.objective, res.method, guide_time_s=guided[0], guide_status=guided[1],
+                        capacity_drop=values.capacity_drop)
         if not res.ok:
             return None, st
         # a plan has commands for its one-step stages; the longer ones only look ahead
@@ -215,9 +229,22 @@ class Coordinator:
         whatever the command's source.
         """
         self._count_station_holds(state)
+        self._learn_capacity(state)
         decision = self._decide(state, forecast)
         decision.command = connecting_at(decision.command, self._connect_now)
+        if self.capacity_gain > 0:
+            self._applied = (state.step, state.n.copy(), decision.command)
         return decision
+
+    def _learn_capacity(self, state: PlantState) -> None:
+        """Update `capacity_drop` from the outflows measured during the step before `state`, if that step's
+        command is this coordinator's (a state without outflows, or after a gap, teaches nothing)."""
+        applied, self._applied = self._applied, None
+        if applied is None or state.outflow is None or state.step != applied[0] + 1:
+            return
+        _, n_rdl, cmd = applied
+        self.capacity_drop = capacity_drop_update(self.net, self.capacity_drop, n_rdl, cmd, state.outflow,
+                                                  self.capacity_gain)
 
     def _decide(self, state: PlantState, forecast: np.ndarray) -> Decision:
         if not self._due(state.step):

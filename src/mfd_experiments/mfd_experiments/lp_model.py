@@ -64,6 +64,7 @@ def predicted_step(net: Network, plan: Plan, state: PlantState, demand: np.ndarr
         connected=state.connected + float(conn.sum()),
     )
     out = (v["transfer"] @ lay.edge_out.T + v["to_station"] @ lay.ev_to_layer.T + v["exit"] @ lay.exit_to_layer.T)
+    new.outflow = out @ lay.layer_region.T
     present = new.vehicles_present() + new.exited
     rec = StepRecord(
         step=state.step,

@@ -112,6 +112,9 @@ TRAJECTORY_KEYS = (
     "solve_time_s",  # solver + setup time of that solve (0 where none)
     "guide_time_s",  # solver + setup time of the guide's solve before it (0 where none)
     "source",  # str: solve / plan / fallback-plan / default
+    # (steps, R) with --capacity-gain > 0 only: vehicles per step each solve lowered the regions'
+    # congested branches by (`mfd_coordinator.capacity`; NaN where no solve)
+    "capacity_drop",
     "solver_status",  # str
     "solve_method",  # str: warm simplex / cold simplex / interior point / ... after warm (cold) stall (failure)
 )

@@ -123,8 +123,16 @@ def step_arrays(statuses: list, steps: int) -> dict:
         if st.source not in ("plan", "after-plan"):
             solved[i] = True
             times[i] = st.solve_time_s + st.setup_time_s
-    return {"solved": solved, "solve_time_s": times, "guide_time_s": guide, "source": source.astype(str),
+    cols = {"solved": solved, "solve_time_s": times, "guide_time_s": guide, "source": source.astype(str),
             "solver_status": status.astype(str), "solve_method": method.astype(str)}
+    drops = [st.capacity_drop for st in statuses[:steps]]
+    learned = [d for d in drops if d is not None]
+    if learned:  # capacity adaptation on: what each solve lowered the congested branches by (NaN: no solve)
+        cols["capacity_drop"] = np.full((steps, len(learned[0])), np.nan)
+        for i, d in enumerate(drops):
+            if d is not None:
+                cols["capacity_drop"][i] = d
+    return cols
 
 
 def no_solves(steps: int) -> dict:

@@ -62,6 +62,17 @@ def sending_flow(net: Network, n_rdl: np.ndarray) -> np.ndarray:
     return n_rdl * share[..., None, None]
 
 
+def commanded_outflow(net: Network, n_rdl: np.ndarray, cmd) -> np.ndarray:
+    """(R,) vehicles a command makes each region send during one step at `n_rdl`: its shares of the sending
+    flows over the boundaries, to the stations and out at the destinations (`cmd`: a `PlantCommand`)."""
+    send = sending_flow(net, n_rdl)
+    src = net.edges[:, 0]
+    crossing = (send[src] * cmd.route).sum(axis=(1, 2))  # (E,)
+    out = np.bincount(src, crossing, net.n_regions) + (send * cmd.charge).sum(axis=(1, 2))
+    np.add.at(out, net.destinations, send[net.destinations, np.arange(len(net.destinations)), 0] * cmd.exit)
+    return out
+
+
 def free_flow_steps(net: Network) -> np.ndarray:
     """(R, D) least steps a vehicle in region r needs to leave the network at destination d.
 

@@ -31,6 +31,10 @@ class PlantState:
     exited: float = 0.0  # cumulative vehicles that reached their destination (S^b)
     ev_requested: float = 0.0  # cumulative EVs with charging demand (S^d)
     connected: float = 0.0  # cumulative EV connections to a charger (S^c)
+    # (R,) vehicles that left each region during step k-1 (over a boundary, to a station, at their
+    # destination), as the plant measured them; None: not measured (a coordinator then keeps its
+    # model's capacities, `mfd_coordinator.capacity`)
+    outflow: np.ndarray | None = None
 
     def copy(self) -> "PlantState":
         return PlantState(
@@ -43,6 +47,7 @@ class PlantState:
             self.exited,
             self.ev_requested,
             self.connected,
+            None if self.outflow is None else self.outflow.copy(),
         )
 
     @property

@@ -177,6 +177,7 @@ class Plant:
             exited=s.exited + float(to_exit.sum()),
             ev_requested=s.ev_requested + float(d_in[:, :, 1:].sum()),
             connected=s.connected + float(conn.sum()),
+            outflow=np.bincount(self._src, to_edge.sum(axis=(1, 2)), R) + (to_exit + rc + rq).sum(axis=(1, 2)),
         )
         rel_err = self._check(new)
         self.state = new

@@ -48,7 +48,7 @@ import numpy as np
 from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters
 from mfd_model.command import PlantCommand, clamped_command, default_command, validate_command
-from mfd_model.laws import sending_flow
+from mfd_model.laws import commanded_outflow, sending_flow
 from mfd_model.network import Network
 from mfd_model.state import PlantState
 
@@ -175,10 +175,8 @@ class PlannedCommands(Sequence):
         """
         net, lay = self.net, self._lay
         src, dst = net.edges[:, 0], net.edges[:, 1]
-        send = sending_flow(net, state.n)
-        crossing = (send[src] * cmd.route).sum(axis=(1, 2))  # (E,)
-        out_r = np.bincount(src, crossing, lay.R) + (send * cmd.charge).sum(axis=(1, 2))
-        np.add.at(out_r, net.destinations, send[net.destinations, np.arange(lay.D), 0] * cmd.exit)
+        crossing = (sending_flow(net, state.n)[src] * cmd.route).sum(axis=(1, 2))  # (E,)
+        out_r = commanded_outflow(net, state.n, cmd)
         available = state.buffer + self._basis["demand"][j].reshape(state.buffer.shape)
         in_r = np.bincount(dst, crossing, lay.R)
         np.add.at(in_r, net.origins, (available * cmd.admission).sum(axis=(1, 2)))

@@ -82,6 +82,9 @@ class LPParameters:
     # (K, V) what a connection in stage k of EV layer v costs by holding its charger
     # past the horizon (the guide's price of its station's chargers then); None: 0
     terminal_charger: np.ndarray | None = None
+    # (R,) vehicles per step each region's congested branch is lowered by after the first
+    # stage (`mfd_coordinator.capacity`); None: the network file's MFDs
+    capacity_drop: np.ndarray | None = None
 
 
 TERMINAL_VALUES = {"terminal_n": "n", "terminal_buffer": "buffer", "terminal_queue": "queue",
@@ -110,7 +113,7 @@ class CoordinatorProblem:
             value = getattr(values, name)
             if name == "send0" and value is None:
                 value = self.no_send_bound
-            if name in ("on_charger_after", "terminal_charger") and value is None:
+            if name in ("on_charger_after", "terminal_charger", "capacity_drop") and value is None:
                 value = np.zeros(p.shape)
             if name in TERMINAL_VALUES and value is None:
                 value = self.free_flow_terminal[TERMINAL_VALUES[name]]
@@ -192,6 +195,9 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         "release": cp.Parameter((H, V), nonneg=True, name="release"),
         "unfulfilled0": cp.Parameter(nonneg=True, name="unfulfilled0"),
         "send0": cp.Parameter(M, nonneg=True, name="send0"),
+        # (R,) vehicles per step each region's congested branch is lowered by after the first stage
+        # (`mfd_coordinator.capacity`: what the plant showed it cannot send)
+        "capacity_drop": cp.Parameter(R, nonneg=True, name="capacity_drop"),
     }
     # decisions (vehicles per step) and states (vehicles after each step)
     v = {
@@ -271,9 +277,11 @@ def build_problem(net: Network, settings: ProblemSettings) -> CoordinatorProblem
         # its region's MFD outflow at the measured state (one speed per region); past
         # critical density the bounds above would let one layer take more than that
         out[0] <= p["send0"],
-        # congested branch of the MFD: q_hat <= q_c - w (rho_hat - rho_c)
+        # congested branch of the MFD: q_hat <= q_c - w (rho_hat - rho_c), lowered after the
+        # first stage by what the plant showed it cannot send (stage 0 is bounded by send0)
         out @ T(lay.layer_region)
-        <= dt * (net.q_c + net.w_back * net.rho_c)[None, :] * ts - cp.multiply(n_hat, dt * w_ts_l[None, :]),
+        <= dt * (net.q_c + net.w_back * net.rho_c)[None, :] * ts - cp.multiply(n_hat, dt * w_ts_l[None, :])
+        - (dt * (np.arange(H) > 0)[:, None]) @ cp.reshape(p["capacity_drop"], (1, R), order="C"),
         # boundary capacity into the receiving region (two linear upper bounds)
         x @ T(lay.edge_total) <= dt * b_ts[dst][None, :],
         x @ T(lay.edge_total) <= dt * fall[dst][None, :] - cp.multiply(n_hat[:, dst], dt * (fall / jam)[dst][None, :]),

@@ -207,6 +207,7 @@ class SumoPlant(RouteGuidance, ChargingStations, PerimeterMetering):
         self.outflow.append(self._out)
         self.transfers.append(self._cross)
         self.state = self._measure(k + 1, tally)
+        self.state.outflow = self._out.copy()
         self._count_ev_waits()
         rel_err = self._check()
         return StepRecord(
