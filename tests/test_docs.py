@@ -147,7 +147,7 @@ def test_anchors_follow_githubs_rule():
         "84-terminal-cost-to-go-and-clearance-bounds-as-built"
     assert anchor("Trajectory files (`runs/*.npz`)") == "trajectory-files-runsnpz"
     assert anchor("The whole suite: `mfd-suite`") == "the-whole-suite-mfd-suite"
-    assert anchor("`mfd/state@1`: simulator → coordinator") == "mfdstate1-simulator--coordinator"
+    assert anchor("`mfd/state@2`: simulator → coordinator") == "mfdstate2-simulator--coordinator"
     assert anchors("# A\n## A\n```\n# not a heading\n```\n## B\n") == {"a", "a-1", "b"}
 
 

@@ -69,7 +69,7 @@ def make(kind, dims=DIMS, seed=0):
             network=dims.network, step=7, sim_time_s=420.0, region_ids=dims.region_ids,
             origin_ids=dims.origin_ids, destination_ids=dims.destination_ids,
             n=counts(R, D, G), buffer=counts(O, D, G), queue=counts(R, D, G), release=counts(R, D, G, S),
-            requested=0.1 + 0.2, exited=1 / 3, ev_requested=0.0, connected=5e-324,
+            requested=0.1 + 0.2, exited=1 / 3, ev_requested=0.0, connected=5e-324, outflow=counts(R),
         )  # fmt: skip
     if kind is ForecastMsg:
         return ForecastMsg(network=dims.network, start_step=3, demand=counts(5, O, D, G))
@@ -121,7 +121,8 @@ def test_encode_accepts_dicts_objects_and_fills_from_dims():
     msg = make(StateMsg)
     # a PlantState-like object: no network, sim time or ids, plus attributes the message ignores
     plant_state = SimpleNamespace(**{k: getattr(msg, k) for k in ("step", "n", "buffer", "queue", "release",
-                                                                  "requested", "exited", "ev_requested", "connected")},
+                                                                  "requested", "exited", "ev_requested", "connected",
+                                                                  "outflow")},
                                   charging="ignored")  # fmt: skip
     text = encode_state(plant_state, DIMS, sim_time_s=420.0)
     assert_same(msg, decode_state(text, DIMS))
@@ -148,7 +149,7 @@ def test_real_network_plant_state_and_default_command_round_trip():
     _, _, plant = run_plant(net, net.scenario("heavy"), max_steps=40)
     st_ = plant.state
     got = decode_state(encode_state(st_, dims, sim_time_s=st_.step * net.sampling_time_s), dims)
-    for name in ("n", "buffer", "queue", "release"):
+    for name in ("n", "buffer", "queue", "release", "outflow"):
         assert np.array_equal(getattr(got, name), getattr(st_, name))
     assert (got.requested, got.connected) == (st_.requested, st_.connected)
     cmd = default_command(net)
@@ -157,6 +158,21 @@ def test_real_network_plant_state_and_default_command_round_trip():
     back = decode_command(encode_command(cmd, dims, **solve), dims)
     assert all(np.array_equal(getattr(back, f), a) for f, a in zip(
         ("admission", "route", "charge", "exit", "queue_release"), cmd.arrays()))  # fmt: skip
+
+
+def test_a_state_without_outflow_leaves_it_out_and_a_version_1_state_reads_as_one():
+    """`outflow` came with @2; a plant that does not measure it leaves it out, and @1 states read without it."""
+    msg = make(StateMsg)
+    msg.outflow = None
+    obj = json.loads(encode(msg, DIMS))
+    assert "outflow" not in obj and obj["schema"] == "mfd/state@2"
+    assert decode_state(json.dumps(obj), DIMS).outflow is None
+    obj["schema"] = "mfd/state@1"
+    old = decode_state(json.dumps(obj), DIMS)
+    assert old.outflow is None and np.array_equal(old.n, msg.n)
+    with_outflow = json.loads(encode(make(StateMsg), DIMS))
+    assert len(with_outflow["outflow"]) == DIMS.R
+    assert decode_state(json.dumps(with_outflow), DIMS).outflow.shape == (DIMS.R,)
 
 
 def test_dims_from_duck_typed_network():
@@ -229,8 +245,12 @@ CASES = {
     "missing-schema": (MetricsMsg, lambda: drop(MetricsMsg, "schema"), "schema", "missing field"),
     "unknown-field": (StateMsg, lambda: set_field(StateMsg, "speed", 1.0), "speed", "unknown field"),
     "wrong-kind": (StateMsg, lambda: set_field(StateMsg, "schema", "mfd/command@1"), "schema", "wrong message kind"),
-    "unsupported-version": (StateMsg, lambda: set_field(StateMsg, "schema", "mfd/state@2"), "schema",
-                            "unsupported version '2'"),  # fmt: skip
+    "unsupported-version": (StateMsg, lambda: set_field(StateMsg, "schema", "mfd/state@3"), "schema",
+                            "unsupported version '3' of mfd/state (this build reads mfd/state@2 and mfd/state@1)"),
+    "null-outflow": (StateMsg, lambda: set_field(StateMsg, "outflow", None), "outflow", "wrong shape"),
+    "negative-outflow": (StateMsg, lambda: set_entry(StateMsg, "outflow", -1.0), "outflow", "negative value -1.0"),
+    "outflow-per-layer": (StateMsg, lambda: set_field(StateMsg, "outflow", [[1.0], [2.0]]), "outflow",
+                          "wrong shape"),  # fmt: skip
     "command-version-1": (CommandMsg, lambda: set_field(CommandMsg, "schema", "mfd/command@1"), "schema",
                           "unsupported version '1' of mfd/command (this build reads mfd/command@2)"),  # fmt: skip
     "edges-of-another-order": (CommandMsg, lambda: set_field(CommandMsg, "edges", [[2, 1], [1, 2]]), "edges",

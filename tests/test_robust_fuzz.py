@@ -148,7 +148,9 @@ def assert_clear_refusal(line, prefix: str, field: str):
 
 # -- hostile messages ------------------------------------------------------------------------
 KINDS = {"command": CommandMsg, "state": StateMsg, "forecast": ForecastMsg}
-SCHEMAS = ("mfd/state@1", "mfd/forecast@1", "mfd/command@2", "mfd/metrics@1", "mfd/command@1")
+SCHEMAS = ("mfd/state@2", "mfd/state@1", "mfd/forecast@1", "mfd/command@2", "mfd/metrics@1", "mfd/command@1")
+# the versions a reader of each kind accepts: not a hostile schema for it
+READABLE = {cls.SCHEMA: {cls.SCHEMA, *cls.READS} for cls in KINDS.values()}
 RAW = "@@raw@@"  # marks a literal that Python values cannot produce: "@@raw@@1e999" -> 1e999
 
 
@@ -236,6 +238,7 @@ def hostile(draw, kind: str, base: dict, step: int | None = None, network: str =
     """(category, field the refusal must name, JSON text) for a message of `kind` derived from a valid `base`."""
     fields = specs(kind)
     names = [n for n, _ in fields]
+    required = [n for n, s in fields if not s.optional]  # an optional field left out is no fault
     cats = ["json", "schema", "missing", "extra", "type", "value", "shape", "ids", "int"]
     if kind == "command":
         cats += ["past", "window", "semantic"]
@@ -266,12 +269,12 @@ def hostile(draw, kind: str, base: dict, step: int | None = None, network: str =
         else:
             right = obj["schema"]
             obj["schema"] = draw(st.one_of(
-                st.sampled_from([s for s in SCHEMAS if s != right]
+                st.sampled_from([s for s in SCHEMAS if s not in READABLE.get(right, {right})]
                                 + [right.rpartition("@")[0] + v for v in ("@0", "@3", "@1.1", "@", "") if v]),
                 safe_text.filter(lambda s: s != right), st.integers(), st.none(), st.lists(st.just(right), max_size=1)))
         return Hostile(cat, "schema", dumps(obj))
     if cat == "missing":
-        gone = draw(st.sets(st.sampled_from(names), min_size=1))
+        gone = draw(st.sets(st.sampled_from(required), min_size=1))
         for n in gone:
             del obj[n]
         return Hostile(cat, next(n for n in names if n in gone), dumps(obj))

@@ -39,6 +39,7 @@ def state_from_msg(msg: StateMsg) -> PlantState:
         exited=msg.exited,
         ev_requested=msg.ev_requested,
         connected=msg.connected,
+        outflow=None if msg.outflow is None else np.array(msg.outflow, dtype=float),
     )
 
 

@@ -86,6 +86,9 @@ class Spec:
     ids: str = ""  # "ids": the Dims attribute the ids must equal
     minimum: int = 0  # "int": smallest allowed value
     nullable: bool = False
+    # the field may be left out (read as None; an explicit null is refused unless nullable) and is
+    # left out when None: a field added to a kind that older messages of it lack
+    optional: bool = False
 
 
 def spec(kind: str, **kw) -> dataclasses.Field:
@@ -202,6 +205,8 @@ def _check_edges(name, value, s: Spec, dims):
 
 def _check_array(name, value, s: Spec, dims):
     """Walk the nested lists level by level (no recursion, so no depth limit)."""
+    if value is None and s.nullable:
+        return None
     want = [None if dims is None or axis == FREE else getattr(dims, axis) for axis in s.axes]
     expected = f"({', '.join(s.axes)})"
     if dims is not None:
@@ -286,7 +291,8 @@ def _specs(cls) -> list[tuple[str, Spec]]:
     return [(f.name, f.metadata["spec"]) for f in dataclasses.fields(cls)]
 
 
-def _check_schema(obj: dict, schema: str) -> None:
+def _check_schema(obj: dict, schema: str, reads: tuple = ()) -> None:
+    """`obj`'s schema is `schema`, or one of the earlier versions in `reads` that this build still reads."""
     if "schema" not in obj:
         raise MessageError("schema", "missing field")
     got = obj["schema"]
@@ -296,14 +302,15 @@ def _check_schema(obj: dict, schema: str) -> None:
     want_name, _, want_version = schema.rpartition("@")
     if name != want_name:
         raise MessageError("schema", f"wrong message kind {got[:MAX_TEXT]!r}, expected {schema!r}")
-    if version != want_version:
-        reason = f"unsupported version {version[:MAX_TEXT]!r} of {name} (this build reads {schema})"
+    if version != want_version and got not in reads:
+        also = "".join(f" and {r}" for r in reads)
+        reason = f"unsupported version {version[:MAX_TEXT]!r} of {name} (this build reads {schema}{also})"
         raise MessageError("schema", reason)
 
 
 def validate(cls, obj: dict, dims: Dims | None):
     """Check a JSON object against message class `cls`; return the message."""
-    _check_schema(obj, cls.SCHEMA)
+    _check_schema(obj, cls.SCHEMA, cls.READS)
     specs = _specs(cls)
     names = {n for n, _ in specs}
     # min, not sorted: a hostile object may hold millions of keys
@@ -312,6 +319,9 @@ def validate(cls, obj: dict, dims: Dims | None):
         raise MessageError(extra[:MAX_TEXT], "unknown field")
     values = {}
     for name, s in specs:
+        if name not in obj and s.optional:
+            values[name] = None
+            continue
         if name not in obj:
             raise MessageError(name, "missing field")
         values[name] = _CHECKS[s.kind](name, obj[name], s, dims)
@@ -403,6 +413,8 @@ def encode_as(cls, src: Any, dims: Dims | None, overrides: dict) -> str:
             value = _lookup(src, name)
             if value is _MISSING:
                 value = _dims_default(s, dims)
+        if s.optional and (value is _MISSING or value is None):
+            continue
         if value is _MISSING or value is None and not s.nullable:
             raise MessageError(name, "missing field")
         obj[name] = _native(name, value, s)

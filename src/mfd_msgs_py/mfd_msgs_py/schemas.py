@@ -19,7 +19,7 @@ import numpy as np
 from .codec import MessageError, decode_as, encode_as, parse, spec, validate
 from .dims import Dims
 
-STATE = "mfd/state@1"
+STATE = "mfd/state@2"
 FORECAST = "mfd/forecast@1"
 COMMAND = "mfd/command@2"
 METRICS = "mfd/metrics@1"
@@ -30,6 +30,7 @@ LEASE_ROLES = ("active", "standby")
 
 class _Message:
     SCHEMA: ClassVar[str]
+    READS: ClassVar[tuple] = ()  # earlier versions this build still reads
 
     @staticmethod
     def cross_check(values: dict) -> None:
@@ -41,6 +42,8 @@ class StateMsg(_Message):
     """Simulator -> coordinator: the plant state at the start of step ``step``."""
 
     SCHEMA: ClassVar[str] = STATE
+    # @1 is @2 without `outflow`: read, with outflow None
+    READS: ClassVar[tuple] = ("mfd/state@1",)
     network: str = spec("network")
     step: int = spec("int")
     sim_time_s: float = spec("number")
@@ -55,6 +58,8 @@ class StateMsg(_Message):
     exited: float = spec("number")
     ev_requested: float = spec("number")
     connected: float = spec("number")
+    # vehicles that left each region during step k-1, as the plant measured them; absent: not measured
+    outflow: np.ndarray | None = spec("array", axes=("R",), optional=True)
 
 
 @dataclass(eq=False)
