@@ -42,11 +42,11 @@ suite: setup
 # region 14) on its fit with B_max = q_c where no capacity was reached, every strategy and no control, run to the end;
 # stopped part way, `make sumo` again runs only the runs not saved yet
 sumo: setup
-	@echo "make sumo: about 6.5 hours on 2 cores (the calibration's 3 runs, 4 x heavy the longest at about half an hour; then 50 SUMO runs of 3-12 min each and 25 of the skewed jam of 10-22 min each, two at a time, measured on a 2-core EPYC)"
+	@echo "make sumo: about 8.5 hours on 2 cores (the calibration's 3 runs, 4 x heavy the longest at about half an hour; then 50 SUMO runs of 3-12 min each and 40 of the skewed jam of 4-30 min each, two at a time, measured on a 2-core EPYC); stopped, it resumes"
 	$(BIN)/mfd-sumo --network config/manhattan16-sumo.yaml --calibrate 1,3,4:16 --calibration-steps 90 \
 		--scenarios heavy,rush --strategies proposed,wdm,nc,sp,none --seeds 5 $(COORD) --jobs $(JOBS) --out $(OUT)/sumo
 	$(BIN)/mfd-sumo --network docs/sumo-results/manhattan16-sumo-skewed-qc.yaml --scenarios jam_to14_60 \
-		--strategies proposed,wdm,nc,sp,none --seeds 5 --max-run-min 720 $(COORD) --jobs $(JOBS) --out $(OUT)/sumo-skewed
+		--strategies proposed,wdm,nc,sp,none --seeds 8 --max-run-min 720 $(COORD) --jobs $(JOBS) --out $(OUT)/sumo-skewed
 
 bench: setup
 	$(BIN)/mfd-bench --out bench-results
