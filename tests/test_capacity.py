@@ -19,7 +19,7 @@ from mfd_coordinator.lp.problem import build_problem
 from mfd_coordinator.lp.settings import ProblemSettings
 from mfd_coordinator.lp.solvers import LPSolver
 from mfd_model.command import default_command
-from mfd_model.laws import commanded_outflow
+from mfd_model.laws import commanded_flows, sending_flow
 from mfd_model.network import load_network, network_from_dict
 from mfd_model.state import empty_state
 from mfd_sim.plant import Plant, run_plant
@@ -42,7 +42,8 @@ def loaded(net, n1=50.0, n2=0.0):
 def test_a_region_that_sent_all_it_could_and_let_out_less_lowers_its_capacity(line):
     cmd = default_command(line)  # region 1 sends everything towards 2
     n = loaded(line)
-    assert commanded_outflow(line, n, cmd) == pytest.approx([14.4, 0.0])
+    crossing, out = commanded_flows(line, sending_flow(line, n), cmd)
+    assert out == pytest.approx([14.4, 0.0]) and crossing == pytest.approx([14.4, 0.0])
     # 10.4 left instead of 14.4: a shortfall of 4, half of it learned at gain 0.5
     drop = capacity_drop_update(line, np.zeros(2), n, cmd, np.array([10.4, 0.0]), 0.5)
     assert drop == pytest.approx([2.0, 0.0])

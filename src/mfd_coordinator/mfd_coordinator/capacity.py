@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfd_model.laws import commanded_outflow, mfd_outflow, sending_flow
+from mfd_model.laws import commanded_flows, mfd_outflow, sending_flow
 from mfd_model.network import Network
 
 # a command that sends at least this share of a region's sending flow holds nothing back there:
@@ -40,8 +40,9 @@ def capacity_drop_update(net: Network, drop: np.ndarray, n_rdl: np.ndarray, cmd,
     command meters) it stays. It never exceeds the region's top outflow.
     """
     drop = np.asarray(drop, dtype=float)
-    asked = commanded_outflow(net, n_rdl, cmd)
-    sendable = sending_flow(net, n_rdl).sum(axis=(1, 2))
+    send = sending_flow(net, n_rdl)
+    _, asked = commanded_flows(net, send, cmd)
+    sendable = send.sum(axis=(1, 2))
     congested = n_rdl.sum(axis=(1, 2)) / net.length_km > net.rho_c
     seen = congested & (sendable > 0) & (asked >= SENT_ALL * sendable)
     shortfall = np.maximum(asked - np.asarray(measured, dtype=float), 0.0)

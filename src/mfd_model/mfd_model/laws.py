@@ -62,15 +62,15 @@ def sending_flow(net: Network, n_rdl: np.ndarray) -> np.ndarray:
     return n_rdl * share[..., None, None]
 
 
-def commanded_outflow(net: Network, n_rdl: np.ndarray, cmd) -> np.ndarray:
-    """(R,) vehicles a command makes each region send during one step at `n_rdl`: its shares of the sending
-    flows over the boundaries, to the stations and out at the destinations (`cmd`: a `PlantCommand`)."""
-    send = sending_flow(net, n_rdl)
+def commanded_flows(net: Network, send: np.ndarray, cmd) -> tuple[np.ndarray, np.ndarray]:
+    """What a command makes the regions send during one step, given their sending flows `send` (R, D, G)
+    (`sending_flow`): (E,) vehicles over each boundary and (R,) vehicles out of each region, over the
+    boundaries, to the stations and out at the destinations (`cmd`: a `PlantCommand`)."""
     src = net.edges[:, 0]
-    crossing = (send[src] * cmd.route).sum(axis=(1, 2))  # (E,)
+    crossing = (send[src] * cmd.route).sum(axis=(1, 2))
     out = np.bincount(src, crossing, net.n_regions) + (send * cmd.charge).sum(axis=(1, 2))
     np.add.at(out, net.destinations, send[net.destinations, np.arange(len(net.destinations)), 0] * cmd.exit)
-    return out
+    return crossing, out
 
 
 def free_flow_steps(net: Network) -> np.ndarray:

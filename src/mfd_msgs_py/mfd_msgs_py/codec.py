@@ -205,8 +205,6 @@ def _check_edges(name, value, s: Spec, dims):
 
 def _check_array(name, value, s: Spec, dims):
     """Walk the nested lists level by level (no recursion, so no depth limit)."""
-    if value is None and s.nullable:
-        return None
     want = [None if dims is None or axis == FREE else getattr(dims, axis) for axis in s.axes]
     expected = f"({', '.join(s.axes)})"
     if dims is not None:

@@ -48,7 +48,7 @@ import numpy as np
 from mfd_coordinator.lp.index_map import IndexMap
 from mfd_coordinator.lp.problem import LPParameters
 from mfd_model.command import PlantCommand, clamped_command, default_command, validate_command
-from mfd_model.laws import commanded_outflow, sending_flow
+from mfd_model.laws import commanded_flows, sending_flow
 from mfd_model.network import Network
 from mfd_model.state import PlantState
 
@@ -174,9 +174,8 @@ class PlannedCommands(Sequence):
         by the measured sending flows.
         """
         net, lay = self.net, self._lay
-        src, dst = net.edges[:, 0], net.edges[:, 1]
-        crossing = (sending_flow(net, state.n)[src] * cmd.route).sum(axis=(1, 2))  # (E,)
-        out_r = commanded_outflow(net, state.n, cmd)
+        dst = net.edges[:, 1]
+        crossing, out_r = commanded_flows(net, sending_flow(net, state.n), cmd)
         available = state.buffer + self._basis["demand"][j].reshape(state.buffer.shape)
         in_r = np.bincount(dst, crossing, lay.R)
         np.add.at(in_r, net.origins, (available * cmd.admission).sum(axis=(1, 2)))
